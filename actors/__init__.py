@@ -1,0 +1,1 @@
+"""The actor role: steps environments with the newest policy and publishes trajectory chunks."""

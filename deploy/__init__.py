@@ -1,0 +1,1 @@
+"""Launching: local mode, multi-machine launch and example cluster files."""

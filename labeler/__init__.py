@@ -1,0 +1,1 @@
+"""The labeler role: scripted teachers and the human labeling web page."""

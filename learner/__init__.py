@@ -1,0 +1,1 @@
+"""The learner role: SAC and PPO on trajectory chunks, publishing policy weights."""

@@ -1,0 +1,320 @@
+"""The zenoh session helper every pbrl process uses.
+
+    with Bus(BusConfig(), run_id="run-1", role="actor", process_id="actor-0") as bus:
+        chunks = bus.publisher(bus.topics.traj("actor-0"))
+        chunks.put(chunk)                       # stamps the header, encodes, sends
+        weights = bus.subscribe(bus.topics.policy_weights, PolicyWeights)
+        got = weights.get(timeout=1.0)          # Received(key, msg) or None
+
+Zenoh delivers into bounded channels (FIFO: a full channel blocks zenoh, which pushes back on
+the sender; ring: the oldest sample is dropped). Python never runs inside zenoh's threads, so
+nothing here can block them while holding the GIL or call back into zenoh.
+
+A process that subscribes (FIFO) to keys it also publishes on must not block on its own full
+channel: create its Bus with ``loopback=False`` (its messages go to other processes only).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+import zenoh
+from google.protobuf.message import Message
+
+from pbrl.config import BusConfig, ConfigError
+from pbrl.schema import (
+    MessageError,
+    ProcessStatus,
+    decode,
+    encode,
+    new_incarnation,
+    stamp,
+)
+from pbrl.topics import Topics, check_name
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
+
+_POLL_MIN_S = 50e-6
+_POLL_MAX_S = 2e-3
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    """Open a zenoh session from a BusConfig (multicast scouting off unless asked for)."""
+    if cfg.zenoh_config:
+        try:
+            conf = zenoh.Config.from_file(cfg.zenoh_config)
+        except zenoh.ZError as exc:
+            raise ConfigError(f"zenoh_config {cfg.zenoh_config}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+    for key, value in cfg.to_zenoh_json().items():
+        if key.endswith("endpoints") and not value and cfg.zenoh_config:
+            continue  # keep the file's endpoints unless flags name some
+        conf.insert_json5(key, json.dumps(value))
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"cannot open a zenoh session ({cfg}): {exc}") from None
+
+
+@dataclass
+class Received(Generic[M]):
+    key: str
+    msg: M
+
+
+class Inbox:
+    """A bounded channel of raw zenoh samples (or queries) with a timeout on ``get``."""
+
+    def __init__(self, session: zenoh.Session, entity, handler_kind: str, capacity: int):
+        self._session = session
+        self._entity = entity
+        self.kind = handler_kind
+        self.capacity = capacity
+
+    def get(self, timeout: float | None = None):
+        """Next item, or None after ``timeout`` seconds (None: wait until the bus closes)."""
+        item = self._try()
+        if item is not None or timeout == 0:
+            return item
+        deadline = None if timeout is None else time.monotonic() + timeout
+        pause = _POLL_MIN_S
+        while True:
+            time.sleep(pause)
+            item = self._try()
+            if item is not None:
+                return item
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+            pause = min(pause * 2, _POLL_MAX_S)
+
+    def drain(self, limit: int) -> list:
+        items = []
+        while len(items) < limit:
+            item = self._try()
+            if item is None:
+                break
+            items.append(item)
+        return items
+
+    def _try(self):
+        try:
+            item = self._entity.try_recv()
+        except zenoh.ZError:
+            item = None
+        if item is None and self._session.is_closed():
+            raise BusClosed("the bus session is closed")
+        return item
+
+    def close(self) -> None:
+        try:
+            self._entity.undeclare()
+        except zenoh.ZError:
+            pass
+
+
+class BusClosed(RuntimeError):
+    """The session closed while a process was still reading from it."""
+
+
+class Subscription(Generic[M]):
+    """Typed subscriber: ``get`` returns Received(key, msg); undecodable samples are counted and
+    logged, never raised into the caller's loop."""
+
+    def __init__(self, inbox: Inbox, cls: type[M]):
+        self.inbox = inbox
+        self.cls = cls
+        self.rejected = 0
+
+    def get(self, timeout: float | None = None) -> Received[M] | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            sample = self.inbox.get(left)
+            if sample is None:
+                return None
+            got = self._decode(sample)
+            if got is not None:
+                return got
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def drain(self, limit: int = 1 << 30) -> list[Received[M]]:
+        out = []
+        for sample in self.inbox.drain(limit):
+            got = self._decode(sample)
+            if got is not None:
+                out.append(got)
+        return out
+
+    def _decode(self, sample) -> Received[M] | None:
+        key = str(sample.key_expr)
+        try:
+            return Received(key, decode(sample.payload.to_bytes(), self.cls, key))
+        except MessageError as exc:
+            self.rejected += 1
+            log.warning("%s (%d rejected so far)", exc, self.rejected)
+            return None
+
+    def close(self) -> None:
+        self.inbox.close()
+
+
+class Publisher:
+    """Stamps each message with run, source, incarnation and this topic's next sequence number."""
+
+    def __init__(self, bus: "Bus", key: str, reliable: bool, block: bool):
+        self.key = key
+        self._bus = bus
+        self._pub = bus.session.declare_publisher(
+            key,
+            allowed_destination=None if bus.loopback else zenoh.Locality.REMOTE,
+            congestion_control=(
+                zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+            ),
+            reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
+        )
+        self.seq = 0
+        self._lock = threading.Lock()
+
+    def put(self, msg: Message) -> bytes:
+        """Send ``msg``; returns the bytes sent (the same bytes the recorder logs)."""
+        with self._lock:
+            stamp(msg.header, self._bus.run_id, self._bus.process_id, self.seq, self._bus.incarnation)
+            payload = encode(msg)
+            self._pub.put(payload)
+            self.seq += 1
+        return payload
+
+    def put_raw(self, payload: bytes) -> None:
+        """Send bytes as they are (replay, or tests of bad input)."""
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        try:
+            self._pub.undeclare()
+        except zenoh.ZError:
+            pass
+
+
+class Bus:
+    """One process's membership of a run: a zenoh session, its liveliness token
+    ``status/<role>/<id>``, and typed publishers, subscribers, queryables and queries."""
+
+    def __init__(self, cfg: BusConfig, run_id: str, role: str, process_id: str,
+                 announce: bool = True, loopback: bool = True):
+        self.cfg = cfg
+        self.run_id = check_name("run id", run_id)
+        self.role = check_name("role", role)
+        self.process_id = check_name("process id", process_id)
+        self.topics = Topics(run_id)
+        self.incarnation = new_incarnation()
+        self.loopback = loopback
+        self.session = open_session(cfg)
+        self._closed = False
+        self._reply_seq = 0
+        self._status_pub = self.publisher(self.topics.status(role, process_id))
+        self._token = None
+        if announce:
+            self.announce()
+
+    def announce(self) -> bytes:
+        """Declare the liveliness token and report RUNNING (returns the status bytes sent). A
+        process that must be subscribed before others talk to it (the recorder) creates the Bus
+        with announce=False, subscribes, then calls this."""
+        key = self.topics.status(self.role, self.process_id)
+        self._token = self.session.liveliness().declare_token(key)
+        return self.status(ProcessStatus.RUNNING)
+
+    # -- publishing
+
+    def publisher(self, key: str, *, reliable: bool = True, block: bool = True) -> Publisher:
+        return Publisher(self, key, reliable, block)
+
+    def status(self, state: int, detail: str = "", **info: str) -> bytes:
+        msg = ProcessStatus(
+            role=self.role, state=state, pid=os.getpid(), hostname=socket.gethostname(),
+            detail=detail,
+        )
+        msg.info.update({k: str(v) for k, v in info.items()})
+        return self._status_pub.put(msg)
+
+    # -- receiving
+
+    def inbox(self, key: str, capacity: int = 256, ring: bool = False) -> Inbox:
+        """Raw samples of ``key``. FIFO (default) pushes back on senders when full; a ring
+        drops the oldest sample instead."""
+        handler = (zenoh.handlers.RingChannel if ring else zenoh.handlers.FifoChannel)(capacity)
+        return Inbox(self.session, self.session.declare_subscriber(key, handler),
+                     "ring" if ring else "fifo", capacity)
+
+    def subscribe(self, key: str, cls: type[M], capacity: int = 256, ring: bool = False) -> Subscription[M]:
+        return Subscription(self.inbox(key, capacity, ring), cls)
+
+    def serve(self, key: str, capacity: int = 64) -> Inbox:
+        """A queryable on ``key``; ``get`` returns zenoh.Query objects to answer with :meth:`reply`."""
+        return Inbox(self.session, self.session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity)),
+                     "fifo", capacity)
+
+    def reply(self, query: zenoh.Query, msg: Message) -> None:
+        stamp(msg.header, self.run_id, self.process_id, self._reply_seq, self.incarnation)
+        self._reply_seq += 1
+        query.reply(query.key_expr, encode(msg))
+
+    def query(
+        self, key: str, cls: type[M], request: Message | None = None, timeout: float = 5.0,
+        parameters: str = "",
+    ) -> list[Received[M]]:
+        """Ask every queryable on ``key``; returns their decoded replies (maybe none)."""
+        payload = None
+        if request is not None:
+            stamp(request.header, self.run_id, self.process_id, self._reply_seq, self.incarnation)
+            self._reply_seq += 1
+            payload = encode(request)
+        selector = f"{key}?{parameters}" if parameters else key
+        out = []
+        for reply in self.session.get(selector, payload=payload, timeout=timeout):
+            if reply.ok is None:
+                log.warning("query %s: error reply %s", key, reply.err.payload.to_bytes()[:200])
+                continue
+            sample_key = str(reply.ok.key_expr)
+            try:
+                out.append(Received(sample_key, decode(reply.ok.payload.to_bytes(), cls, sample_key)))
+            except MessageError as exc:
+                log.warning("%s", exc)
+        return out
+
+    def members(self, role: str = "*") -> list[str]:
+        """Live processes by liveliness token: keys ``pbrl/<run>/status/<role>/<id>``."""
+        replies = self.session.liveliness().get(self.topics.status(role, "*"), timeout=2.0)
+        return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+
+    # -- lifetime
+
+    def close(self, state: int = ProcessStatus.STOPPED, detail: str = "") -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.status(state, detail)
+            if self._token is not None:
+                self._token.undeclare()
+        except zenoh.ZError:
+            pass
+        self.session.close()
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        failed = exc_type is not None and not issubclass(exc_type, (KeyboardInterrupt, BusClosed))
+        self.close(ProcessStatus.FAILED if failed else ProcessStatus.STOPPED, repr(exc) if failed else "")

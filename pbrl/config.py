@@ -1,0 +1,107 @@
+"""Configuration shared by every process: how it joins the bus.
+
+Every process command takes ``--mode``, ``--connect`` and ``--listen`` (repeatable), or the same
+keys from a YAML file given with ``--config``; flags override the file.
+
+    mode: client                     # peer | client | router
+    connect: [tcp/10.0.0.1:7447]
+    listen: []
+    multicast_scouting: false
+    zenoh_config: deploy/tls.json5   # optional: a full zenoh config file, for TLS and the like
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+MODES = ("peer", "client", "router")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot work; the text names the key and what to do."""
+
+
+@dataclass
+class BusConfig:
+    mode: str = "client"
+    connect: list[str] = field(default_factory=lambda: [DEFAULT_ROUTER])
+    listen: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    zenoh_config: str | None = None
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ConfigError(f"mode {self.mode!r} is not one of {', '.join(MODES)}")
+        for key in ("connect", "listen"):
+            value = getattr(self, key)
+            if isinstance(value, str):
+                setattr(self, key, [value])
+            for endpoint in getattr(self, key):
+                if "/" not in endpoint:
+                    raise ConfigError(
+                        f"{key} endpoint {endpoint!r} needs a protocol, e.g. tcp/127.0.0.1:7447"
+                    )
+
+    def to_zenoh_json(self) -> dict[str, Any]:
+        return {
+            "mode": self.mode,
+            "connect/endpoints": self.connect,
+            "listen/endpoints": self.listen,
+            "scouting/multicast/enabled": self.multicast_scouting,
+        }
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {path} is not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping of keys, not {type(data).__name__}")
+    return data
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("bus (zenoh)")
+    group.add_argument("--config", help="YAML file with mode/connect/listen and role settings")
+    group.add_argument("--mode", choices=("peer", "client"), help="zenoh mode (default client)")
+    group.add_argument(
+        "--connect", action="append", metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default {DEFAULT_ROUTER})",
+    )
+    group.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable"
+    )
+
+
+def bus_config_from_args(
+    args: argparse.Namespace, mode: str | None = None, defaults: dict[str, Any] | None = None
+) -> BusConfig:
+    """BusConfig from ``defaults``, then the config file (if any), then flags."""
+    file_values = load_yaml(args.config) if getattr(args, "config", None) else {}
+    known = {f.name for f in fields(BusConfig)}
+    values = dict(defaults or {})
+    values.update({k: v for k, v in file_values.items() if k in known})
+    for key in ("mode", "connect", "listen"):
+        flag = getattr(args, key, None)
+        if flag is not None:
+            values[key] = flag
+    if mode is not None:
+        values["mode"] = mode
+    return BusConfig(**values)
+
+
+def dump(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, default=str)

@@ -1,0 +1,154 @@
+"""Every key expression pbrl uses, relative to ``pbrl/<run_id>/``, and the schema each carries.
+
+    >>> Topics("run-1").traj("actor-0")
+    'pbrl/run-1/traj/actor-0'
+    >>> schema_for("traj/actor-0") is TrajectoryChunk
+    True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from google.protobuf.message import Message
+
+from pbrl.schema import (
+    Label,
+    Metrics,
+    PolicyWeights,
+    PreferenceQuery,
+    ProcessStatus,
+    RewardModelSnapshot,
+    RewardPredictReply,
+    RewardPredictRequest,
+    TrajectoryChunk,
+)
+
+ROOT = "pbrl"
+
+# relative key pattern -> message type put there (for queryables: the reply type)
+TOPIC_SCHEMAS: dict[str, type[Message]] = {
+    "traj/*": TrajectoryChunk,
+    "policy/weights": PolicyWeights,
+    "policy/latest": PolicyWeights,
+    "reward/model": RewardModelSnapshot,
+    "reward/latest": RewardModelSnapshot,
+    "reward/predict": RewardPredictReply,
+    "queries/next": PreferenceQuery,
+    "labels/*": Label,
+    "metrics/*": Metrics,
+    "status/*/*": ProcessStatus,
+}
+
+# queryables: pattern -> request payload type (None: the query carries parameters only)
+QUERY_REQUESTS: dict[str, type[Message] | None] = {
+    "policy/latest": None,
+    "reward/latest": None,
+    "reward/predict": RewardPredictRequest,
+    "queries/next": None,
+}
+
+_SEGMENT_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
+
+
+def check_name(kind: str, name: str) -> str:
+    """Run, role and process ids become key-expression chunks: keep them plain."""
+    if not name or not set(name) <= _SEGMENT_CHARS:
+        raise ValueError(
+            f"{kind} {name!r} must be non-empty and use only letters, digits, '-', '_' and '.'"
+        )
+    return name
+
+
+def match(pattern: str, relative_key: str) -> bool:
+    """Whether a relative key matches a pattern where ``*`` is one chunk and ``**`` any rest."""
+    p, k = pattern.split("/"), relative_key.split("/")
+    for i, part in enumerate(p):
+        if part == "**":
+            return True
+        if i >= len(k) or (part != "*" and part != k[i]):
+            return False
+    return len(p) == len(k)
+
+
+def schema_for(relative_key: str) -> type[Message] | None:
+    for pattern, cls in TOPIC_SCHEMAS.items():
+        if match(pattern, relative_key):
+            return cls
+    return None
+
+
+@dataclass(frozen=True)
+class Topics:
+    """Absolute key expressions of one run."""
+
+    run_id: str
+
+    def __post_init__(self):
+        check_name("run id", self.run_id)
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.run_id}"
+
+    def key(self, relative: str) -> str:
+        return f"{self.prefix}/{relative}"
+
+    def relative(self, key: str) -> str:
+        """'pbrl/<run>/traj/a0' -> 'traj/a0'; raises ValueError for another run's key."""
+        head = self.prefix + "/"
+        if not key.startswith(head):
+            raise ValueError(f"{key!r} is not under {head}")
+        return key[len(head):]
+
+    @property
+    def everything(self) -> str:
+        return self.key("**")
+
+    def traj(self, actor_id: str) -> str:
+        return self.key(f"traj/{actor_id}")
+
+    @property
+    def traj_all(self) -> str:
+        return self.key("traj/*")
+
+    @property
+    def policy_weights(self) -> str:
+        return self.key("policy/weights")
+
+    @property
+    def policy_latest(self) -> str:
+        return self.key("policy/latest")
+
+    @property
+    def reward_model(self) -> str:
+        return self.key("reward/model")
+
+    @property
+    def reward_latest(self) -> str:
+        return self.key("reward/latest")
+
+    @property
+    def reward_predict(self) -> str:
+        return self.key("reward/predict")
+
+    @property
+    def queries_next(self) -> str:
+        return self.key("queries/next")
+
+    def labels(self, labeler_id: str) -> str:
+        return self.key(f"labels/{labeler_id}")
+
+    @property
+    def labels_all(self) -> str:
+        return self.key("labels/*")
+
+    def metrics(self, source_id: str) -> str:
+        return self.key(f"metrics/{source_id}")
+
+    def status(self, role: str, process_id: str) -> str:
+        return self.key(f"status/{role}/{process_id}")
+
+    @property
+    def status_all(self) -> str:
+        return self.key("status/*/*")

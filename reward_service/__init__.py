@@ -1,0 +1,1 @@
+"""The reward-service role: ensemble reward model, prediction serving and query selection."""
