@@ -95,6 +95,27 @@ def test_every_message_type_crosses_between_processes(two_processes, run_id, pro
             time.sleep(0.1)
 
 
+def test_bus_keys_come_from_a_config_file_and_flags_override(tmp_path):
+    import argparse
+
+    from pbrl.config import add_bus_arguments, bus_config_from_args
+
+    cfg_file = tmp_path / "bus.yaml"
+    cfg_file.write_text("mode: peer\nconnect: [tcp/10.0.0.1:7447]\nlisten: tcp/0.0.0.0:7448\nlr: 3e-4\n")
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    cfg = bus_config_from_args(parser.parse_args(["--config", str(cfg_file)]))
+    assert (cfg.mode, cfg.connect, cfg.listen) == ("peer", ["tcp/10.0.0.1:7447"], ["tcp/0.0.0.0:7448"])
+    cfg = bus_config_from_args(parser.parse_args(
+        ["--config", str(cfg_file), "--mode", "client", "--connect", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2"]))
+    assert (cfg.mode, cfg.connect) == ("client", ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"])
+    cfg_file.write_text("- not\n- a mapping\n")
+    with pytest.raises(ConfigError, match="must hold a mapping"):
+        bus_config_from_args(parser.parse_args(["--config", str(cfg_file)]))
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        bus_config_from_args(parser.parse_args(["--config", str(tmp_path / "missing.yaml")]))
+
+
 def test_bad_endpoint_is_a_clear_config_error():
     with pytest.raises(ConfigError, match="needs a protocol"):
         BusConfig(connect=["127.0.0.1:7447"])

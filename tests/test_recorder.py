@@ -182,6 +182,13 @@ def test_bad_payloads_are_kept_counted_and_do_not_stop_the_recorder(procs, route
     with LogReader(out) as log:
         raw = {t: [m.data for m in log.messages(topics=[t], decode_messages=False)] for t in log.topics()}
         good = [m.msg.header.seq for m in log.messages(topics="labels/*")]
+    # a generic protobuf decoder reads the log from the schemas registered in it, as Foxglove does
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+    with open(out, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        generic = [m.decoded_message for m in reader.iter_decoded_messages(topics=[f"pbrl/{run_id}/labels/oracle-0"])]
+    assert [(g.query_id, g.choice) for g in generic] == [("q-000042", S.Choice.RIGHT)] * 5
     assert sorted(raw[f"pbrl/{run_id}/traj/actor-0{UNDECODABLE_SUFFIX}"]) == sorted([garbage, truncated])
     assert raw[f"pbrl/{run_id}/labels/oracle-0{UNDECODABLE_SUFFIX}"] == [newer]
     assert good == [0, 1, 3, 3, 4]
