@@ -1,4 +1,7 @@
-"""The ``pbrl`` command. Roles are imported only when their command runs."""
+"""The ``pbrl`` command. Roles are imported only when their command runs.
+
+A role command (``pbrl actor ...``) hands the rest of the command line to that role's
+``main(argv)``, so the role owns its own flags and nothing here imports it otherwise."""
 
 from __future__ import annotations
 
@@ -59,6 +62,14 @@ def _log_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+# command -> (module with main(argv) -> int, one-line help)
+ROLE_COMMANDS = {
+    "actor": ("actors.main", "step environments and publish trajectory chunks"),
+    "learner": ("learner.main", "train SAC or PPO on the actors' chunks, publish weights"),
+    "reward-service": ("reward_service.main", "ensemble reward model: predictions and queries"),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pbrl", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
@@ -67,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="a zenoh router every other process can connect to")
     add_bus_arguments(p)
     p.set_defaults(func=_router)
+
+    for name, (_, text) in ROLE_COMMANDS.items():
+        sub.add_parser(name, help=text, add_help=False)
 
     p = sub.add_parser("record", help="record every message of a run to an MCAP file")
     add_bus_arguments(p)
@@ -91,19 +105,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `pbrl log info f | head` ends quietly
+    verbose = bool(argv) and argv[0] in ("-v", "--verbose")
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     from pbrl.logfile import LogError
     from pbrl.schema import MessageError
 
+    rest = argv[1:] if verbose else argv
+    command = rest[0] if rest else ""
     try:
+        if command in ROLE_COMMANDS:
+            import importlib
+
+            module = importlib.import_module(ROLE_COMMANDS[command][0])
+            return module.main(rest[1:])
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except (ConfigError, LogError, MessageError) as exc:
-        print(f"pbrl {args.command}: error: {exc}", file=sys.stderr)
+        print(f"pbrl {command}: error: {exc}", file=sys.stderr)
         return 2
 
 

@@ -105,3 +105,79 @@ def bus_config_from_args(
 
 def dump(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
+
+
+def from_dict(cls, values: dict[str, Any] | None, where: str):
+    """Build a (flat) config dataclass from a mapping, refusing unknown keys and bad types.
+
+    ``where`` names the section in errors, e.g. "learner.sac"."""
+    values = dict(values or {})
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {', '.join(unknown)} in {where}; known keys: {', '.join(sorted(known))}"
+        )
+    defaults = cls()
+    for name, value in values.items():
+        default = getattr(defaults, name)
+        values[name] = _coerce(value, default, f"{where}.{name}")
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _coerce(value: Any, default: Any, where: str) -> Any:
+    if default is None or value is None:
+        return value
+    kind = type(default)
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{where} must be true or false, not {value!r}")
+    if kind in (int, float):
+        if isinstance(value, bool):
+            raise ConfigError(f"{where} must be a number, not {value!r}")
+        try:
+            number = float(value) if kind is float else value
+            if kind is int:
+                if isinstance(value, float) and not value.is_integer():
+                    raise ValueError
+                number = int(float(value)) if isinstance(value, str) else int(value)
+            return number
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where} must be {'an integer' if kind is int else 'a number'}, "
+                              f"not {value!r}") from None
+    if kind in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, not {value!r}")
+        return kind(value)
+    if kind is str and not isinstance(value, str):
+        raise ConfigError(f"{where} must be a string, not {value!r}")
+    return value
+
+
+def parse_overrides(pairs: list[str] | None) -> dict[str, Any]:
+    """``["sac.lr=1e-3", "seed=3"]`` -> ``{"sac": {"lr": "1e-3"}, "seed": "3"}`` (YAML-parsed values)."""
+    out: dict[str, Any] = {}
+    for pair in pairs or []:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {pair!r}: expected KEY=VALUE, e.g. --set sac.lr=1e-3")
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """Deep merge of two nested mappings; ``extra`` wins."""
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
