@@ -30,6 +30,7 @@ from pbrl.proto.pbrl_pb2 import (  # noqa: F401  (re-exported: the message types
     Choice,
     Header,
     Label,
+    LabelAck,
     Metrics,
     NamedArray,
     PolicyWeights,
@@ -56,6 +57,7 @@ SCHEMAS: dict[str, tuple[type[Message], int, int]] = {
         RewardPredictReply,
         PreferenceQuery,
         Label,
+        LabelAck,
         Metrics,
         ProcessStatus,
     )

@@ -14,6 +14,7 @@ from google.protobuf.message import Message
 
 from pbrl.schema import (
     Label,
+    LabelAck,
     Metrics,
     PolicyWeights,
     PreferenceQuery,
@@ -36,6 +37,7 @@ TOPIC_SCHEMAS: dict[str, type[Message]] = {
     "reward/predict": RewardPredictReply,
     "queries/next": PreferenceQuery,
     "labels/*": Label,
+    "acks/*": LabelAck,
     "metrics/*": Metrics,
     "status/*/*": ProcessStatus,
 }
@@ -142,6 +144,9 @@ class Topics:
     @property
     def labels_all(self) -> str:
         return self.key("labels/*")
+
+    def acks(self, labeler_id: str) -> str:
+        return self.key(f"acks/{labeler_id}")
 
     def metrics(self, source_id: str) -> str:
         return self.key(f"metrics/{source_id}")

@@ -53,6 +53,10 @@ def examples(seed: int = 0) -> dict[str, S.Message]:
     label = S.Label(query_id="q-000042", labeler_id="oracle-0", teacher="oracle",
                     choice=S.Choice.RIGHT, model_version=3, response_time_s=0.012)
 
+    ack = S.LabelAck(query_id="q-000042", labeler_id="oracle-0", accepted=False,
+                     reason="query q-000042 was already answered", labels_total=17,
+                     queue_length=3, budget_total=500)
+
     metrics = S.Metrics(role="learner", step=20000)
     metrics.values.update({"eval/return": -350.5, "loss/critic": 0.125, "updates_per_s": 101.0})
 
@@ -68,6 +72,7 @@ def examples(seed: int = 0) -> dict[str, S.Message]:
         "reward/predict#reply": reply,
         "queries/next": query,
         "labels/oracle-0": label,
+        "acks/oracle-0": ack,
         "metrics/learner": metrics,
         "status/actor/actor-0": status,
     }

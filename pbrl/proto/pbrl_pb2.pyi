@@ -238,6 +238,28 @@ class Label(_message.Message):
     end: int
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., query_id: _Optional[str] = ..., labeler_id: _Optional[str] = ..., teacher: _Optional[str] = ..., choice: _Optional[_Union[Choice, str]] = ..., model_version: _Optional[int] = ..., response_time_s: _Optional[float] = ..., end: _Optional[int] = ...) -> None: ...
 
+class LabelAck(_message.Message):
+    __slots__ = ("header", "query_id", "labeler_id", "accepted", "reason", "labels_total", "queue_length", "budget_total", "end")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    QUERY_ID_FIELD_NUMBER: _ClassVar[int]
+    LABELER_ID_FIELD_NUMBER: _ClassVar[int]
+    ACCEPTED_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    LABELS_TOTAL_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_LENGTH_FIELD_NUMBER: _ClassVar[int]
+    BUDGET_TOTAL_FIELD_NUMBER: _ClassVar[int]
+    END_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    query_id: str
+    labeler_id: str
+    accepted: bool
+    reason: str
+    labels_total: int
+    queue_length: int
+    budget_total: int
+    end: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., query_id: _Optional[str] = ..., labeler_id: _Optional[str] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., labels_total: _Optional[int] = ..., queue_length: _Optional[int] = ..., budget_total: _Optional[int] = ..., end: _Optional[int] = ...) -> None: ...
+
 class Metrics(_message.Message):
     __slots__ = ("header", "role", "step", "values", "end")
     class ValuesEntry(_message.Message):
