@@ -67,6 +67,7 @@ ROLE_COMMANDS = {
     "actor": ("actors.main", "step environments and publish trajectory chunks"),
     "learner": ("learner.main", "train SAC or PPO on the actors' chunks, publish weights"),
     "reward-service": ("reward_service.main", "ensemble reward model: predictions and queries"),
+    "labeler": ("labeler.main", "answer preference queries: scripted teachers or a person"),
 }
 
 
