@@ -1,0 +1,192 @@
+"""The reward network every role shares: an ensemble of K MLPs r̂(s,a) (or r̂(s)).
+
+The reward service trains it; the learner rebuilds it from a ``RewardModelSnapshot`` and evaluates
+it locally:
+
+    model = RewardEnsemble.from_snapshot(snapshot)
+    members, mean, std = model.predict(obs, act)     # [K, B], [B], [B], normalised
+
+Served reward = (raw - norm_mean) / norm_std, with the normaliser carried by the snapshot (it is
+part of the model version). ``std`` is the population std across the K members.
+
+The members' weights are stacked ([K, fan_in, fan_out]), so one batched matmul per layer evaluates
+every member; each member still has its own parameters, initialisation and (under Adam) optimiser
+state. Observations and actions of any shape are flattened per step; inputs are standardised with
+``in_mean``/``in_std`` buffers that travel with the weights.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from pbrl.schema import RewardModelSnapshot, pack_named, unpack_named
+
+SPEC_KIND = "mlp_ensemble"
+LEAKY_SLOPE = 0.01  # Christiano et al. 2017: leaky ReLU, alpha 0.01
+
+
+def _tensor(x) -> Tensor:
+    if isinstance(x, np.ndarray) and not x.flags.writeable:
+        x = x.copy()  # torch warns on read-only arrays, such as those unpacked from a message
+    return torch.as_tensor(x)
+
+
+class RewardEnsemble(nn.Module):
+    """K independent MLP reward nets evaluated together.
+
+    ``obs_dim``/``act_dim`` are the flattened per-step sizes; ``state_only`` drops the action
+    from the input (r̂(s))."""
+
+    def __init__(self, obs_dim: int, act_dim: int = 0, members: int = 3,
+                 hidden: tuple[int, ...] | list[int] = (64, 64), state_only: bool = False,
+                 generator: torch.Generator | None = None):
+        super().__init__()
+        if obs_dim < 1 or members < 1 or act_dim < 0 or any(h < 1 for h in hidden):
+            raise ValueError(f"bad ensemble shape: obs_dim={obs_dim} act_dim={act_dim} "
+                             f"members={members} hidden={list(hidden)}")
+        if not state_only and act_dim == 0:
+            raise ValueError("a state-action reward net needs act_dim >= 1; use state_only=True for r̂(s)")
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.members = int(members)
+        self.hidden = [int(h) for h in hidden]
+        self.state_only = bool(state_only)
+        self.input_dim = self.obs_dim + (0 if self.state_only else self.act_dim)
+        sizes = [self.input_dim, *self.hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = 1.0 / math.sqrt(fan_in)  # nn.Linear's default initialisation, per member
+            w = torch.empty(self.members, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
+            b = torch.empty(self.members, 1, fan_out).uniform_(-bound, bound, generator=generator)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(b))
+        self.register_buffer("in_mean", torch.zeros(self.input_dim))
+        self.register_buffer("in_std", torch.ones(self.input_dim))
+        self.version = 0
+        self.norm_mean = 0.0
+        self.norm_std = 1.0
+        self.num_labels = 0
+        self.heldout_accuracy = float("nan")
+
+    # ------------------------------------------------------------------ description
+
+    def spec(self) -> dict:
+        return {"kind": SPEC_KIND, "members": self.members, "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim, "hidden": self.hidden, "state_only": self.state_only,
+                "activation": "leaky_relu"}
+
+    def fresh(self, generator: torch.Generator | None = None) -> "RewardEnsemble":
+        """A newly initialised ensemble of the same shape (no normalisers, version 0)."""
+        s = self.spec()
+        return RewardEnsemble(s["obs_dim"], s["act_dim"], s["members"], s["hidden"], s["state_only"],
+                              generator=generator)
+
+    def set_input_normaliser(self, inputs: Tensor | np.ndarray) -> None:
+        """Standardise inputs with the mean/std of ``inputs`` [N, input_dim]."""
+        x = torch.as_tensor(inputs, dtype=torch.float32).reshape(-1, self.input_dim)
+        self.in_mean.copy_(x.mean(0))
+        self.in_std.copy_(x.std(0, unbiased=False).clamp_min(1e-6))
+
+    # ------------------------------------------------------------------ evaluation
+
+    def inputs(self, obs, act=None, lead: int = 1) -> Tensor:
+        """Net inputs [*lead_shape, input_dim] from obs [*lead_shape, *obs_shape] and act
+        [*lead_shape, *act_shape] (``lead`` leading dims are kept, the rest flattened).
+
+        Raises ValueError naming the problem when a size does not match this model."""
+        o = _tensor(obs)
+        if o.dim() < lead:
+            raise ValueError(f"obs has shape {list(o.shape)}: expected {lead} batch dim(s) then the observation")
+        lead_shape, step_shape = o.shape[:lead], list(o.shape[lead:])
+        o = o.reshape(*lead_shape, math.prod(step_shape)).to(torch.float32)
+        if o.shape[-1] != self.obs_dim:
+            raise ValueError(f"observation size {o.shape[-1]} (shape {step_shape}) "
+                             f"does not match this reward model's obs_dim {self.obs_dim}")
+        if self.state_only:
+            return o
+        a = None if act is None else _tensor(act)
+        if a is None or (a.numel() == 0 and o.numel() > 0):
+            raise ValueError(f"this reward model is r̂(s,a): send actions [batch, {self.act_dim}] with the observations")
+        if tuple(a.shape[:lead]) != tuple(lead_shape):
+            raise ValueError(f"actions have batch shape {list(a.shape[:lead])} but observations "
+                             f"{list(lead_shape)}: send one action per observation")
+        a = a.reshape(*lead_shape, math.prod(a.shape[lead:])).to(torch.float32)
+        if a.shape[-1] != self.act_dim:
+            raise ValueError(f"action size {a.shape[-1]} does not match this reward model's act_dim {self.act_dim}")
+        return torch.cat([o, a], dim=-1)
+
+    def raw(self, x: Tensor) -> Tensor:
+        """Unnormalised rewards. x: [M, input_dim] (every member sees the same inputs) or
+        [K, M, input_dim] (member k sees x[k]) -> [K, M]."""
+        x = (x - self.in_mean) / self.in_std
+        n_layers = len(self.weights)
+        if x.dim() == 2:  # shared inputs: one GEMM for the first layer of every member
+            w0 = self.weights[0]
+            h = (x @ w0.permute(1, 0, 2).reshape(self.input_dim, -1)).reshape(x.shape[0], self.members, -1)
+            h = h.permute(1, 0, 2) + self.biases[0]
+        else:
+            h = torch.baddbmm(self.biases[0], x, self.weights[0])
+        for i in range(1, n_layers):
+            h = torch.baddbmm(self.biases[i], nn.functional.leaky_relu(h, LEAKY_SLOPE), self.weights[i])
+        return h.squeeze(-1)
+
+    def segment_returns(self, x: Tensor) -> Tensor:
+        """Undiscounted raw returns. x: [N, H, input_dim] or [K, N, H, input_dim] -> [K, N]."""
+        *lead, steps, dim = x.shape
+        flat = x.reshape(*lead[:-1], lead[-1] * steps, dim)
+        return self.raw(flat).reshape(self.members, lead[-1], steps).sum(-1)
+
+    @torch.no_grad()
+    def predict(self, obs, act=None) -> tuple[Tensor, Tensor, Tensor]:
+        """Normalised rewards of a batch: obs [B, *obs_shape], act [B, *act_shape] (or None for a
+        state-only model) -> (members [K, B], mean [B], std [B])."""
+        members = (self.raw(self.inputs(obs, act)) - self.norm_mean) / self.norm_std
+        return members, members.mean(0), members.std(0, unbiased=False)
+
+    # ------------------------------------------------------------------ snapshots
+
+    def to_snapshot(self) -> RewardModelSnapshot:
+        msg = RewardModelSnapshot(
+            version=self.version, spec_json=json.dumps(self.spec(), sort_keys=True),
+            norm_mean=self.norm_mean, norm_std=self.norm_std, num_labels=self.num_labels,
+            heldout_accuracy=self.heldout_accuracy,
+        )
+        pack_named({k: v.detach().cpu().numpy() for k, v in self.state_dict().items()}, msg.tensors)
+        return msg
+
+    @classmethod
+    def from_snapshot(cls, msg: RewardModelSnapshot) -> "RewardEnsemble":
+        """Rebuild a published model; raises ValueError if the snapshot does not describe one."""
+        try:
+            spec = json.loads(msg.spec_json)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"reward model snapshot v{msg.version}: spec_json is not JSON ({exc})") from None
+        if spec.get("kind") != SPEC_KIND:
+            raise ValueError(f"reward model snapshot v{msg.version} is of kind {spec.get('kind')!r}, "
+                             f"this pbrl reads {SPEC_KIND!r}")
+        model = cls(spec["obs_dim"], spec["act_dim"], spec["members"], spec["hidden"], spec["state_only"])
+        tensors = unpack_named(msg.tensors, "reward/model")
+        expected = model.state_dict()
+        if set(tensors) != set(expected):
+            raise ValueError(f"reward model snapshot v{msg.version}: tensors {sorted(tensors)} do not "
+                             f"match the spec's {sorted(expected)}")
+        for name, value in tensors.items():
+            if tuple(value.shape) != tuple(expected[name].shape):
+                raise ValueError(f"reward model snapshot v{msg.version}: {name} has shape "
+                                 f"{list(value.shape)}, the spec needs {list(expected[name].shape)}")
+        model.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in tensors.items()})
+        if not (msg.norm_std > 0 and math.isfinite(msg.norm_std) and math.isfinite(msg.norm_mean)):
+            raise ValueError(f"reward model snapshot v{msg.version}: normaliser "
+                             f"({msg.norm_mean}, {msg.norm_std}) is not usable")
+        model.version = int(msg.version)
+        model.norm_mean = float(msg.norm_mean)
+        model.norm_std = float(msg.norm_std)
+        model.num_labels = int(msg.num_labels)
+        model.heldout_accuracy = float(msg.heldout_accuracy)
+        return model

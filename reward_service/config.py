@@ -1,0 +1,105 @@
+"""The reward service's one typed config: the ``reward_service:`` section of ``--config``.
+
+Every key can be overridden with ``--set KEY=VALUE``; unknown keys and bad values are refused by
+name (``pbrl.config.ConfigError``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pbrl.config import ConfigError
+
+ACQUISITIONS = ("uniform", "disagreement", "entropy", "bald", "variation_ratio", "kcenter",
+                "near_on_policy")
+RETRAIN_MODES = ("scratch", "finetune")
+SHORT_TAILS = ("drop", "pad")
+
+
+@dataclass
+class RewardServiceConfig:
+    seed: int = 0
+    torch_threads: int = 1
+
+    # the model: K MLP members r̂(s,a), or r̂(s) with state_only
+    ensemble_size: int = 3
+    hidden_sizes: list = field(default_factory=lambda: [64, 64])
+    state_only: bool = False
+
+    # training (Bradley-Terry cross-entropy; ties are 0.5)
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    minibatch_size: int = 64
+    epochs: int = 50
+    early_stopping_patience: int = 0   # epochs without a better held-out accuracy; 0: all epochs
+    heldout_fraction: float = 0.1      # labels kept out of training, chosen by query id
+    bootstrap: bool = True             # each member on its own resample of the labels
+    error_model_rate: float = 0.0      # 0.1: the labeler answers at random 10% of the time
+    retrain: str = "scratch"           # "scratch": reinitialise every update; "finetune"
+    max_labels: int = 0                # train on the most recent N labels only; 0: all
+    train_every_labels: int = 0        # also refit after this many new labels; 0: per batch only
+    norm_samples: int = 10000          # recent pool steps for the normaliser and agreement
+
+    # the segment pool
+    segment_length: int = 50
+    short_tail: str = "drop"           # an episode's last < segment_length steps: drop or pad
+    pool_size: int = 5000              # segments kept (the most recent)
+
+    # query selection
+    acquisition: str = "disagreement"
+    oversampling: int = 10             # candidates = oversampling * acquisition_size pairs
+    acquisition_size: int = 10
+    refit_between_acquisitions: bool = True
+    near_on_policy_episodes: int = 10
+    queue_size: int = 0                # refill the queue below this; 0: acquisition_size
+
+    # the label budget
+    budget_total: int = 0              # 0: unlimited
+    budget_per_round: int = 0          # 0: no per-round limit
+    round_every_steps: int = 0         # env steps per round; 0: next round when one is answered
+    budget_schedule: list = field(default_factory=list)  # [[env_steps, labels], ...] ceiling
+
+    # leases and reporting
+    lease_s: float = 60.0
+    max_lease_s: float = 3600.0
+    metrics_interval_s: float = 2.0
+
+    def __post_init__(self):
+        if self.acquisition not in ACQUISITIONS:
+            raise ConfigError(f"reward_service.acquisition {self.acquisition!r} is not one of "
+                              f"{', '.join(ACQUISITIONS)}")
+        if self.retrain not in RETRAIN_MODES:
+            raise ConfigError(f"reward_service.retrain {self.retrain!r} is not one of {', '.join(RETRAIN_MODES)}")
+        if self.short_tail not in SHORT_TAILS:
+            raise ConfigError(f"reward_service.short_tail {self.short_tail!r} is not one of {', '.join(SHORT_TAILS)}")
+        positive = ("ensemble_size", "minibatch_size", "epochs", "segment_length", "pool_size",
+                    "oversampling", "acquisition_size", "near_on_policy_episodes", "norm_samples",
+                    "torch_threads")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"reward_service.{name} must be at least 1, not {getattr(self, name)}")
+        for name in ("early_stopping_patience", "max_labels", "train_every_labels", "queue_size",
+                     "budget_total", "budget_per_round", "round_every_steps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"reward_service.{name} must be >= 0, not {getattr(self, name)}")
+        if not all(isinstance(h, int) and h >= 1 for h in self.hidden_sizes):
+            raise ConfigError(f"reward_service.hidden_sizes must be a list of positive integers, "
+                              f"not {self.hidden_sizes!r}")
+        if not 0.0 <= self.heldout_fraction < 1.0:
+            raise ConfigError(f"reward_service.heldout_fraction must be in [0, 1), not {self.heldout_fraction}")
+        if not 0.0 <= self.error_model_rate < 1.0:
+            raise ConfigError(f"reward_service.error_model_rate must be in [0, 1), not {self.error_model_rate}")
+        if not 0 < self.lease_s <= self.max_lease_s:
+            raise ConfigError(f"reward_service.lease_s must be in (0, max_lease_s={self.max_lease_s}], "
+                              f"not {self.lease_s}")
+        points = self.budget_schedule
+        if points and not (
+            all(isinstance(p, (list, tuple)) and len(p) == 2 for p in points)
+            and all(b[0] > a[0] and b[1] >= a[1] for a, b in zip(points, points[1:]))
+        ):
+            raise ConfigError("reward_service.budget_schedule must be [[env_steps, labels], ...] with "
+                              f"env_steps increasing and labels not decreasing, not {points!r}")
+
+    @property
+    def queue_target(self) -> int:
+        return self.queue_size or self.acquisition_size

@@ -1,0 +1,194 @@
+"""Pending queries, labeler leases, answers and the label budget.
+
+A query is handed to one labeler at a time under a lease; a lease that runs out puts the query
+back in the queue. A label is accepted once per query id, only from the labeler holding a live
+lease; everything else is refused with a reason. Queries and accepted labels are written to the
+:class:`StateStore` (fsync'd) before they take effect, and replayed from it at start.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbrl.schema import Choice, Label, PreferenceQuery, decode, encode, label_value
+from reward_service.config import RewardServiceConfig
+from reward_service.store import LABEL, LEASE, QUERY, StateStore
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Lease:
+    labeler: str
+    expires_ns: int
+
+
+def _when(ns: int) -> str:
+    return time.strftime("%H:%M:%S", time.localtime(ns / 1e9)) + f".{(ns // 1_000_000) % 1000:03d}"
+
+
+class QueryBook:
+    """``pending``: issued, unanswered queries in issue order; ``labeled``: accepted, trainable
+    answers as (query, P[left ≻ right]) in arrival order."""
+
+    def __init__(self, store: StateStore, clock=time.time_ns):
+        self.store = store
+        self.clock = clock
+        self.pending: dict[str, PreferenceQuery] = {}
+        self.leases: dict[str, Lease] = {}
+        self.closed: dict[str, str] = {}
+        self.labeled: list[tuple[PreferenceQuery, float]] = []
+        self.issued = 0
+        self.answered = 0          # accepted answers, SKIP included
+        self.skipped = 0
+        self.refused = 0
+        self.leases_expired = 0
+        self._replay()
+
+    def _replay(self) -> None:
+        for kind, payload in self.store.records:
+            if kind == QUERY:
+                q = decode(payload, PreferenceQuery, str(self.store.path))
+                self.pending[q.query_id] = q
+                self.issued += 1
+            elif kind == LEASE:
+                rec = json.loads(payload)
+                if rec["q"] in self.pending:
+                    self.leases[rec["q"]] = Lease(rec["l"], rec["exp"])
+            elif kind == LABEL:
+                label = decode(payload, Label, str(self.store.path))
+                if label.query_id in self.pending:
+                    self._close(label)
+                else:
+                    log.warning("journal: label for query %s that was never issued: ignored", label.query_id)
+
+    # ------------------------------------------------------------------ issuing and leasing
+
+    def add(self, queries: list[PreferenceQuery]) -> None:
+        """Issue queries (made with ids from :meth:`next_ids`); durable when this returns."""
+        self.store.append([(QUERY, encode(q)) for q in queries], sync=True)
+        for q in queries:
+            self.pending[q.query_id] = q
+        self.issued += len(queries)
+
+    def next_ids(self, n: int) -> list[str]:
+        return [f"q{self.issued + i:07d}" for i in range(n)]
+
+    def _live(self, qid: str, now: int) -> Lease | None:
+        lease = self.leases.get(qid)
+        return lease if lease is not None and lease.expires_ns > now else None
+
+    @property
+    def queue_length(self) -> int:
+        """Queries waiting for a labeler (pending and not under a live lease)."""
+        now = self.clock()
+        return sum(1 for qid in self.pending if self._live(qid, now) is None)
+
+    @property
+    def leased(self) -> int:
+        return len(self.pending) - self.queue_length
+
+    def lease(self, labeler: str, lease_s: float) -> PreferenceQuery | None:
+        """The oldest query no one holds, leased to ``labeler`` for ``lease_s`` seconds; None when
+        every pending query is leased (or none is pending)."""
+        now = self.clock()
+        for qid, q in self.pending.items():
+            if self._live(qid, now) is None:
+                expires = now + int(lease_s * 1e9)
+                self.leases[qid] = Lease(labeler, expires)
+                # not fsync'd: a lease lost to a power cut only makes the query available sooner
+                self.store.append([(LEASE, json.dumps({"q": qid, "l": labeler, "exp": expires}).encode())],
+                                  sync=False)
+                out = PreferenceQuery()
+                out.CopyFrom(q)
+                out.lease_expires_ns = expires
+                return out
+        return None
+
+    def release_expired(self) -> int:
+        """Forget leases that ran out (their queries are back in the queue); returns how many."""
+        now = self.clock()
+        gone = [qid for qid, lease in self.leases.items() if lease.expires_ns <= now]
+        for qid in gone:
+            del self.leases[qid]
+        self.leases_expired += len(gone)
+        return len(gone)
+
+    # ------------------------------------------------------------------ answers
+
+    def answer(self, label: Label, labeler: str) -> str:
+        """Accept ``label`` from ``labeler`` (durably) and return "", or return why it is refused."""
+        reason = self._refusal(label, labeler)
+        if reason:
+            self.refused += 1
+            return reason
+        self.store.append([(LABEL, encode(label))], sync=True)
+        self._close(label)
+        return ""
+
+    def _refusal(self, label: Label, labeler: str) -> str:
+        qid = label.query_id
+        if qid in self.closed:
+            return f"duplicate: query {qid} was already answered ({self.closed[qid]}); each query is accepted once"
+        if qid not in self.pending:
+            return f"unknown query id {qid!r}: this reward service never issued it (another run or service?)"
+        if label.choice not in (Choice.LEFT, Choice.RIGHT, Choice.EQUAL, Choice.SKIP):
+            return f"choice {Choice.Name(label.choice) if label.choice in Choice.values() else label.choice} " \
+                   f"is not an answer: send LEFT, RIGHT, EQUAL or SKIP"
+        lease = self.leases.get(qid)
+        now = self.clock()
+        if lease is None:
+            return (f"query {qid} is not leased to {labeler}: its lease expired and it went back to the "
+                    "queue (or it was never pulled); pull it again from queries/next")
+        if lease.expires_ns <= now:
+            return (f"expired: the lease of {lease.labeler} on query {qid} ran out at {_when(lease.expires_ns)}; "
+                    "the query went back to the queue; ask for a longer lease_s")
+        if lease.labeler != labeler:
+            return f"query {qid} is leased to {lease.labeler}, not {labeler} (your lease expired)"
+        return ""
+
+    def _close(self, label: Label) -> None:
+        q = self.pending.pop(label.query_id)
+        self.leases.pop(label.query_id, None)
+        self.answered += 1
+        value = label_value(label.choice)
+        if value is None:
+            self.skipped += 1
+            self.closed[label.query_id] = f"skipped by {label.labeler_id}"
+        else:
+            self.closed[label.query_id] = f"{Choice.Name(label.choice)} by {label.labeler_id}"
+            self.labeled.append((q, value))
+
+
+class LabelBudget:
+    """How many more queries may be issued now: the least of the total budget, the rounds begun so
+    far times the per-round budget, and the schedule's ceiling at the current env step."""
+
+    def __init__(self, cfg: RewardServiceConfig):
+        self.total = cfg.budget_total
+        self.per_round = cfg.budget_per_round
+        self.every = cfg.round_every_steps
+        self.schedule = np.asarray(cfg.budget_schedule, np.float64).reshape(-1, 2)
+
+    def ceiling(self, answered: int, env_steps: int) -> float:
+        caps = [float("inf")]
+        if self.total:
+            caps.append(self.total)
+        if self.per_round:
+            rounds = env_steps // self.every + 1 if self.every else answered // self.per_round + 1
+            caps.append(rounds * self.per_round)
+        if len(self.schedule):
+            caps.append(float(np.floor(np.interp(env_steps, self.schedule[:, 0], self.schedule[:, 1]))))
+        return min(caps)
+
+    def room(self, issued_open: int, answered: int, env_steps: int) -> float:
+        """Queries that may be issued now, given ``issued_open`` pending and ``answered`` done."""
+        return max(0.0, self.ceiling(answered, env_steps) - answered - issued_open)
+
+    def left(self, answered: int) -> float:
+        return float(self.total - answered) if self.total else float("inf")

@@ -1,0 +1,219 @@
+"""Fitting the ensemble to preference labels (Bradley-Terry cross-entropy).
+
+    P̂_k[σ⁰ ≻ σ¹] = sigmoid(R_k(σ⁰) - R_k(σ¹)),  R_k(σ) = Σ_t r̂_k(s_t, a_t)
+
+optionally under the random-answer error model P = (1 - ε) P̂ + ε/2. Labels y are P[σ⁰ ≻ σ¹]:
+1, 0 or 0.5 for a tie. Each member trains on its own bootstrap resample of the training labels
+(or all of them) in its own minibatch order; held-out labels are never trained on.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pbrl.reward_nets import RewardEnsemble
+from pbrl.schema import PreferenceQuery, unpack
+from reward_service.config import RewardServiceConfig
+
+
+@dataclass
+class PairData:
+    """Labelled pairs as net inputs: left/right [N, H, input_dim] float32, y [N] = P[left ≻ right],
+    heldout [N] bool."""
+
+    left: np.ndarray
+    right: np.ndarray
+    y: np.ndarray
+    heldout: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.y)
+
+
+def segment_inputs(obs: np.ndarray, act: np.ndarray, state_only: bool) -> np.ndarray:
+    """Net inputs [n, H, D] float32 of segments: obs [n, H, *obs_shape], act [n, H, *act_shape]."""
+    n, steps = obs.shape[:2]
+    o = obs.reshape(n, steps, -1).astype(np.float32)
+    if state_only:
+        return o
+    return np.concatenate([o, act.reshape(n, steps, -1).astype(np.float32)], axis=-1)
+
+
+def is_heldout(query_id: str, fraction: float) -> bool:
+    """Whether a label is held out: fixed by its query id, so a restart keeps the same split."""
+    return zlib.crc32(query_id.encode()) % 10_000 < fraction * 10_000
+
+
+class LabelSet:
+    """Trainable labels as net inputs, in arrival order."""
+
+    def __init__(self, state_only: bool, heldout_fraction: float):
+        self.state_only = state_only
+        self.heldout_fraction = heldout_fraction
+        self._left: list[np.ndarray] = []
+        self._right: list[np.ndarray] = []
+        self._rewards: list[np.ndarray] = []
+        self._y: list[float] = []
+        self._heldout: list[bool] = []
+
+    def __len__(self) -> int:
+        return len(self._y)
+
+    def add(self, query: PreferenceQuery, y: float) -> None:
+        for seg, out in ((query.left, self._left), (query.right, self._right)):
+            obs, act = unpack(seg.obs, "obs")[None], unpack(seg.action, "action")[None]
+            out.append(segment_inputs(obs, act, self.state_only)[0])
+            self._rewards.append(unpack(seg.env_reward, "env_reward"))
+        self._y.append(y)
+        self._heldout.append(is_heldout(query.query_id, self.heldout_fraction))
+
+    def pair_data(self, max_labels: int = 0) -> PairData:
+        """The most recent ``max_labels`` labels (all with 0); at least one is kept for training."""
+        lo = max(0, len(self) - max_labels) if max_labels else 0
+        heldout = np.asarray(self._heldout[lo:], bool)
+        if heldout.all():
+            heldout[:] = False
+        return PairData(np.stack(self._left[lo:]), np.stack(self._right[lo:]),
+                        np.asarray(self._y[lo:], np.float32), heldout)
+
+    def steps(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every labelled step: inputs [S, D] and env reward [S] (recent data before the pool fills)."""
+        inputs = np.concatenate([np.stack(self._left), np.stack(self._right)])
+        rewards = np.stack(self._rewards).reshape(len(self), 2, -1)
+        return inputs.reshape(-1, inputs.shape[-1]), np.concatenate([rewards[:, 0], rewards[:, 1]]).reshape(-1)
+
+
+@dataclass
+class FitResult:
+    model: RewardEnsemble
+    epochs: int
+    train_loss: float
+    train_accuracy: float
+    heldout_accuracy: float   # nan without held-out (non-tie) labels
+    heldout_loss: float
+    seconds: float
+
+
+def preference_logits(model: RewardEnsemble, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """R_k(left) - R_k(right): [K, n] from left/right [n, H, D] (shared) or [K, n, H, D] (per member)."""
+    n = left.shape[-3]
+    both = model.segment_returns(torch.cat([left, right], dim=-3))
+    return both[:, :n] - both[:, n:]
+
+
+def preference_probs(logits: torch.Tensor | np.ndarray, error_rate: float = 0.0):
+    """P[left ≻ right] from return differences, under the random-answer error model."""
+    if isinstance(logits, np.ndarray):
+        p = 1.0 / (1.0 + np.exp(-np.clip(logits, -60, 60)))
+    else:
+        p = torch.sigmoid(logits)
+    return (1.0 - error_rate) * p + error_rate / 2 if error_rate else p
+
+
+def preference_loss(logits: torch.Tensor, y: torch.Tensor, error_rate: float = 0.0) -> torch.Tensor:
+    """Cross-entropy between the predicted and the labelled preference, elementwise."""
+    if not error_rate:
+        return torch.nn.functional.binary_cross_entropy_with_logits(logits, y, reduction="none")
+    p = preference_probs(logits, error_rate)
+    return -(y * torch.log(p) + (1 - y) * torch.log1p(-p))
+
+
+def _evaluate(model: RewardEnsemble, left, right, y, error_rate: float) -> tuple[float, float]:
+    """(accuracy of the ensemble-mean preference on non-tie labels, mean loss)."""
+    if len(y) == 0:
+        return float("nan"), float("nan")
+    with torch.no_grad():
+        logits = torch.cat([preference_logits(model, left[i:i + 256], right[i:i + 256])
+                            for i in range(0, len(y), 256)], dim=1)
+        loss = preference_loss(logits, y.expand_as(logits), error_rate).mean().item()
+        p = preference_probs(logits, error_rate).mean(0)
+    decided = y != 0.5
+    if not decided.any():
+        return float("nan"), loss
+    return ((p[decided] > 0.5) == (y[decided] > 0.5)).float().mean().item(), loss
+
+
+def fit(model: RewardEnsemble, data: PairData, cfg: RewardServiceConfig, rng: np.random.Generator) -> FitResult:
+    """Train on ``data`` and return the fitted model (a new object; ``model`` is not changed).
+
+    With ``cfg.retrain == "scratch"`` the result is a freshly initialised ensemble of the same
+    shape, its input normaliser set from the training inputs; with "finetune" it continues from
+    ``model``. Early stopping keeps the epoch with the best held-out accuracy."""
+    started = time.perf_counter()
+    train = np.flatnonzero(~data.heldout)
+    held = np.flatnonzero(data.heldout)
+    if len(train) == 0:
+        raise ValueError("no training labels (all are held out): label more pairs first")
+    left = torch.from_numpy(data.left)
+    right = torch.from_numpy(data.right)
+    y = torch.from_numpy(data.y.astype(np.float32))
+    tl, tr, ty = left[train], right[train], y[train]
+    hl, hr, hy = left[held], right[held], y[held]
+
+    if cfg.retrain == "scratch":
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        net = model.fresh(generator=gen)
+        net.set_input_normaliser(torch.cat([tl, tr]).reshape(-1, net.input_dim))
+    else:
+        net = copy.deepcopy(model)
+    K, n = net.members, len(train)
+    resample = rng.integers(0, n, (K, n)) if cfg.bootstrap else np.tile(np.arange(n), (K, 1))
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    member = torch.arange(K)[:, None]
+
+    best = (-math.inf, math.inf)
+    best_state = None
+    since_best = 0
+    train_loss = float("nan")
+    epoch = 0
+    for epoch in range(1, cfg.epochs + 1):
+        order = np.take_along_axis(resample, np.argsort(rng.random((K, n)), axis=1), axis=1)
+        total = 0.0
+        for start in range(0, n, cfg.minibatch_size):
+            idx = torch.from_numpy(order[:, start:start + cfg.minibatch_size])
+            logits = preference_logits(net, tl[idx], tr[idx])        # [K, b]
+            loss = preference_loss(logits, ty[idx], cfg.error_model_rate).mean(1).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.item() * idx.shape[1]
+        train_loss = total / (n * K)
+        if cfg.early_stopping_patience and len(held):
+            acc, hloss = _evaluate(net, hl, hr, hy, cfg.error_model_rate)
+            score = (acc if not math.isnan(acc) else -math.inf, hloss)
+            if score[0] > best[0] or (score[0] == best[0] and score[1] < best[1]):
+                best, best_state, since_best = score, copy.deepcopy(net.state_dict()), 0
+            else:
+                since_best += 1
+                if since_best >= cfg.early_stopping_patience:
+                    break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    train_acc, _ = _evaluate(net, tl, tr, ty, cfg.error_model_rate)
+    held_acc, held_loss = _evaluate(net, hl, hr, hy, cfg.error_model_rate)
+    net.num_labels = len(data)
+    net.heldout_accuracy = held_acc
+    return FitResult(net, epoch, train_loss, train_acc, held_acc, held_loss, time.perf_counter() - started)
+
+
+def set_normaliser(model: RewardEnsemble, inputs: torch.Tensor) -> None:
+    """Zero mean, unit std of the ensemble-mean raw reward over ``inputs`` [S, input_dim]."""
+    with torch.no_grad():
+        mean_reward = model.raw(inputs).mean(0)
+    std = mean_reward.std(unbiased=False).item() if len(mean_reward) > 1 else 0.0
+    model.norm_mean = mean_reward.mean().item() if len(mean_reward) else 0.0
+    model.norm_std = std if std > 1e-6 else 1.0
+
+
+def agreement(predicted: np.ndarray, env_reward: np.ndarray) -> float:
+    """Pearson correlation of r̂ with the environment's reward; nan when either is constant."""
+    if len(predicted) < 2 or np.std(predicted) < 1e-12 or np.std(env_reward) < 1e-12:
+        return float("nan")
+    return float(np.corrcoef(predicted, env_reward)[0, 1])

@@ -1,0 +1,80 @@
+"""Fitting the ensemble to scripted labels of a known reward."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pbrl.reward_nets import RewardEnsemble
+from reward_service.config import RewardServiceConfig
+from reward_service.training import PairData, fit, preference_logits, preference_loss, set_normaliser
+
+torch.set_num_threads(1)
+
+OBS, ACT, H = 6, 2, 50
+
+
+def linear_pairs(n: int, w: np.ndarray, rng: np.random.Generator):
+    """n pairs of random segments [n, H, OBS+ACT] with oracle labels of r(s) = w·s."""
+    segs = rng.standard_normal((2 * n, H, OBS + ACT)).astype(np.float32)
+    ret = (segs[..., :OBS] @ w).sum(-1)
+    return segs[:n], segs[n:], (ret[:n] > ret[n:]).astype(np.float32)
+
+
+@pytest.mark.timeout(120)
+def test_ensemble_learns_a_linear_reward_to_95_percent_heldout_accuracy():
+    rng = np.random.default_rng(0)
+    w = rng.standard_normal(OBS)
+    left, right, y = linear_pairs(600, w, rng)
+    heldout = rng.random(600) < 0.2
+    cfg = RewardServiceConfig(hidden_sizes=[32, 32], epochs=40, early_stopping_patience=8, lr=1e-2)
+    result = fit(RewardEnsemble(OBS, ACT, 3, [32, 32]), PairData(left, right, y, heldout), cfg,
+                 np.random.default_rng(1))
+    assert result.heldout_accuracy >= 0.95, result
+    assert result.model.heldout_accuracy == result.heldout_accuracy
+
+    # and on pairs it has never seen
+    tl, tr, ty = linear_pairs(1000, w, rng)
+    with torch.no_grad():
+        p = torch.sigmoid(preference_logits(result.model, torch.from_numpy(tl), torch.from_numpy(tr))).mean(0)
+    assert ((p.numpy() > 0.5) == (ty > 0.5)).mean() >= 0.95
+
+    # the normalised reward has zero mean, unit std on recent data and tracks the true reward
+    steps = torch.from_numpy(tl.reshape(-1, OBS + ACT))
+    set_normaliser(result.model, steps)
+    _, mean, _ = result.model.predict(steps[:, :OBS], steps[:, OBS:])
+    assert abs(mean.mean().item()) < 1e-3 and abs(mean.std(unbiased=False).item() - 1) < 1e-3
+    assert np.corrcoef(mean.numpy(), steps[:, :OBS].numpy() @ w)[0, 1] > 0.9
+
+
+def test_ties_pull_returns_together_and_the_error_model_bounds_the_loss():
+    logits = torch.tensor([[4.0, -4.0, 0.0]])
+    tie = torch.full((1, 3), 0.5)
+    loss = preference_loss(logits, tie)
+    assert loss[0, 2] < loss[0, 0] and torch.isclose(loss[0, 0], loss[0, 1])
+    # with 10% random answers no prediction is ever certain: a wrong confident one costs <= -ln 0.05
+    wrong = preference_loss(torch.tensor([[60.0]]), torch.tensor([[0.0]]), error_rate=0.1)
+    assert wrong.item() == pytest.approx(-np.log(0.05), rel=1e-4)
+    assert preference_loss(torch.tensor([[60.0]]), torch.tensor([[0.0]])).item() > 50
+
+
+def test_bootstrap_members_differ_and_scratch_refits_are_reproducible():
+    rng = np.random.default_rng(5)
+    left, right, y = linear_pairs(64, rng.standard_normal(OBS), rng)
+    data = PairData(left, right, y, np.zeros(64, bool))
+    cfg = RewardServiceConfig(hidden_sizes=[8], epochs=3, minibatch_size=16)
+    base = RewardEnsemble(OBS, ACT, 3, [8])
+    a = fit(base, data, cfg, np.random.default_rng(9)).model
+    b = fit(base, data, cfg, np.random.default_rng(9)).model
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb)
+    members, _, _ = a.predict(torch.from_numpy(left[0, :, :OBS]), torch.from_numpy(left[0, :, OBS:]))
+    assert (members[0] - members[1]).abs().mean() > 1e-3
+    # fine-tuning continues from the given model and leaves it untouched
+    before = [p.detach().clone() for p in a.parameters()]
+    tuned = fit(a, data, RewardServiceConfig(hidden_sizes=[8], epochs=1, retrain="finetune"),
+                np.random.default_rng(2)).model
+    assert all(torch.equal(p, q) for p, q in zip(before, a.parameters()))
+    assert not all(torch.equal(p, q) for p, q in zip(before, tuned.parameters()))
+    torch.testing.assert_close(tuned.in_mean, a.in_mean)
