@@ -1,0 +1,411 @@
+"""The human labeling page: ``pbrl labeler --teacher human --port 8000``.
+
+Each annotator opens the page, gives a name and labels as ``<labeler id>.<name>``: that id holds
+its own leases at the reward service, so no query is shown to two annotators at once. A single
+supplier thread pulls queries for every active annotator and renders them (the GL contexts live in
+that thread), keeping ``prefetch`` queries ready beyond the one on screen, so after the first query
+a person does not wait for a render.
+
+HTTP API (JSON; every /api request carries ``X-Pbrl-Token`` when a token is set):
+
+    POST /api/join   {"name": "alice", "key": optional, to resume}  -> {"key", "labeler_id"}
+    GET  /api/next?key=K&wait=S      -> {"query": {...}} or {"waiting": true}; long-polls S seconds
+    GET  /api/clip?key=K&query=Q&side=left|right                     -> the clip's JPEG strip
+    POST /api/label  {"key", "query_id", "choice": "left|right|equal|skip"} -> the service's ack
+
+The page itself (``/``, ``/static/...``) holds no data and loads without the token, so that it can
+ask for one. Binding to a non-loopback address without a token generates one (printed at start).
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import json
+import logging
+import re
+import secrets
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
+
+from pbrl.bus import Bus, BusClosed
+from pbrl.config import ConfigError
+from pbrl.process import StopSignal
+from pbrl.schema import Choice, PreferenceQuery
+
+from labeler.queries import QueryDesk
+from labeler.render import Clip, ClipRenderer
+from labeler.teachers import LabelerConfig
+
+log = logging.getLogger("labeler.web")
+
+STATIC = Path(__file__).with_name("static")
+_STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
+                 "/static/page.js": ("page.js", "text/javascript; charset=utf-8"),
+                 "/static/page.css": ("page.css", "text/css; charset=utf-8")}
+_NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+_CHOICES = {"left": Choice.LEFT, "right": Choice.RIGHT, "equal": Choice.EQUAL, "skip": Choice.SKIP}
+_LEASE_MARGIN_NS = 5_000_000_000  # a prepared query this close to its lease's end is not shown
+_MAX_WAIT_S = 20.0
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass
+class Prepared:
+    """A leased query with both clips rendered."""
+
+    query: PreferenceQuery
+    left: Clip
+    right: Clip
+    arrived_ns: int                  # wall clock when the pull returned it
+    rendered_ns: int
+    shown_at: float | None = None    # monotonic time of its first delivery to the page
+    fetched: set = field(default_factory=set)  # the sides whose clip the page has fetched
+
+
+@dataclass
+class Annotator:
+    name: str
+    key: str
+    labeler_id: str
+    last_seen: float
+    ready: deque = field(default_factory=deque)  # Prepared; ready[0] is on screen
+    given: int = 0
+
+
+class Desk:
+    """Annotators, their prepared queries and the supplier thread that fills them."""
+
+    def __init__(self, bus: Bus, cfg: LabelerConfig, base_id: str, stop: StopSignal):
+        self.cfg = cfg
+        self.base_id = base_id
+        self.stop = stop
+        self.queries = QueryDesk(bus)
+        self.annotators: dict[str, Annotator] = {}   # by key
+        self.cond = threading.Condition()
+        self.render_errors = 0
+        self._supplier = threading.Thread(target=self._supply, name="supplier", daemon=True)
+
+    def start(self) -> None:
+        self._supplier.start()
+
+    def join(self, name: str, key: str | None) -> Annotator:
+        if not _NAME.match(name or ""):
+            raise ValueError("name must be 1-32 letters, digits, '-' or '_'")
+        now = time.monotonic()
+        with self.cond:
+            if key and key in self.annotators and self.annotators[key].name == name:
+                self.annotators[key].last_seen = now
+                return self.annotators[key]
+            for other in self.annotators.values():
+                if other.name == name:
+                    raise PermissionError(f"the name {name!r} is in use on another page: pick another")
+            a = Annotator(name, secrets.token_urlsafe(16), f"{self.base_id}.{name}", now)
+            self.annotators[a.key] = a
+            self.cond.notify_all()
+            return a
+
+    def annotator(self, key: str) -> Annotator:
+        with self.cond:
+            a = self.annotators.get(key or "")
+            if a is None:
+                raise LookupError("unknown annotator key: join again with your name")
+            a.last_seen = time.monotonic()
+            return a
+
+    def current(self, a: Annotator, wait_s: float) -> Prepared | None:
+        """The query on the annotator's screen, waiting up to ``wait_s`` for one to be ready."""
+        deadline = time.monotonic() + wait_s
+        with self.cond:
+            while True:
+                while a.ready and a.ready[0].shown_at is None and \
+                        a.ready[0].query.lease_expires_ns - time.time_ns() < _LEASE_MARGIN_NS:
+                    a.ready.popleft()  # its lease runs out: the service gives it to someone else
+                    self.cond.notify_all()
+                if a.ready:
+                    item = a.ready[0]
+                    if item.shown_at is None:
+                        item.shown_at = time.monotonic()
+                    return item
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stop.is_set():
+                    return None
+                self.cond.wait(min(left, 0.5))
+                a.last_seen = time.monotonic()
+
+    def answer(self, a: Annotator, query_id: str, choice: int) -> dict:
+        with self.cond:
+            if not a.ready or a.ready[0].query.query_id != query_id or a.ready[0].shown_at is None:
+                raise LookupError(f"query {query_id!r} is not the one on your screen: reload the page")
+            item = a.ready.popleft()
+            self.cond.notify_all()
+        self.queries.answer(a.labeler_id, "human", item.query, choice,
+                            time.monotonic() - item.shown_at)
+        ack = self.queries.wait_ack(a.labeler_id, query_id, self.cfg.ack_timeout_s)
+        if ack is None:
+            return {"accepted": None,
+                    "reason": f"no answer from the reward service within {self.cfg.ack_timeout_s:g} s"}
+        if ack.accepted and choice != Choice.SKIP:
+            with self.cond:
+                a.given += 1
+        return {"accepted": ack.accepted, "reason": ack.reason}
+
+    def progress(self, a: Annotator) -> dict:
+        p = self.queries.progress
+        return {"given": a.given, "labels_total": p.labels_total if p else None,
+                "queue_length": p.queue_length if p else None,
+                "budget_total": p.budget_total if p else None}
+
+    def _needy(self) -> Annotator | None:
+        """The active annotator with the fewest queries ready, if any has fewer than it should."""
+        now = time.monotonic()
+        with self.cond:
+            for key in [k for k, a in self.annotators.items() if now - a.last_seen > self.cfg.idle_s]:
+                log.info("annotator %s left (idle %.0f s)", self.annotators[key].name, self.cfg.idle_s)
+                del self.annotators[key]  # its leases run out at the service
+            # render ahead only once the page has the clips on screen: a render running while the
+            # page switches to the next pair would slow that switch down (2 cores, one GIL)
+            short = [a for a in self.annotators.values()
+                     if not a.ready or (len(a.ready) < 1 + self.cfg.prefetch
+                                        and len(a.ready[0].fetched) == 2)]
+            return min(short, key=lambda a: len(a.ready)) if short else None
+
+    def _supply(self) -> None:
+        renderer = ClipRenderer(self.cfg.width, self.cfg.height, self.cfg.shadows,
+                                self.cfg.reflections, self.cfg.jpeg_quality)
+        try:
+            while not self.stop.is_set():
+                a = self._needy()
+                if a is None:
+                    with self.cond:
+                        self.cond.wait(0.2)
+                    continue
+                query = self.queries.pull(a.labeler_id, self.cfg.human_lease_s, self.cfg.query_timeout_s)
+                if query is None:
+                    self.stop.wait(self.cfg.poll_s)
+                    continue
+                arrived = time.time_ns()
+                try:
+                    left = renderer.render(query.env_id, query.left)
+                    right = renderer.render(query.env_id, query.right)
+                except ValueError as exc:
+                    self.render_errors += 1
+                    log.warning("declining query %s: cannot render it: %s", query.query_id, exc)
+                    self.queries.answer(a.labeler_id, "human", query, Choice.SKIP, 0.0)
+                    continue
+                with self.cond:
+                    if a.key in self.annotators:
+                        a.ready.append(Prepared(query, left, right, arrived, time.time_ns()))
+                        self.cond.notify_all()
+        except BusClosed:
+            pass
+        finally:
+            renderer.close()
+
+
+class LabelingServer(ThreadingHTTPServer):
+    daemon_threads = True
+
+    def __init__(self, desk: Desk, host: str, port: int, token: str):
+        self.desk = desk
+        self.token = token
+        self.loopback = is_loopback(host)
+        super().__init__((host, port), Handler)
+
+    @property
+    def port(self) -> int:
+        return self.server_address[1]
+
+
+class Handler(BaseHTTPRequestHandler):
+    server: LabelingServer
+    protocol_version = "HTTP/1.1"
+
+    def log_message(self, fmt, *args):  # requests at debug level; never the token
+        log.debug("%s %s", self.address_string(), fmt % args)
+
+    # -- plumbing
+
+    def _send(self, status: int, body: bytes, ctype: str, extra: dict | None = None) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _json(self, status: int, obj: dict) -> None:
+        self._send(status, json.dumps(obj).encode(), "application/json")
+
+    def _error(self, status: int, text: str) -> None:
+        self._json(status, {"error": text})
+
+    def _allowed(self, api: bool) -> bool:
+        """Host check against DNS rebinding on loopback; the token on every API request."""
+        if self.server.loopback:
+            host = (self.headers.get("Host") or "").rsplit(":", 1)[0].strip("[]")
+            if not is_loopback(host):
+                self._error(HTTPStatus.FORBIDDEN, f"Host {host!r} refused: open the page via 127.0.0.1")
+                return False
+        if api and self.server.token:
+            given = self.headers.get("X-Pbrl-Token", "")
+            if not given:
+                self._error(HTTPStatus.UNAUTHORIZED, "token required: enter the labeler's token")
+                return False
+            if not hmac.compare_digest(given.encode(), self.server.token.encode()):
+                self._error(HTTPStatus.FORBIDDEN, "wrong token")
+                return False
+        return True
+
+    def _body(self) -> dict | None:
+        if not (self.headers.get("Content-Type") or "").startswith("application/json"):
+            self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send JSON (Content-Type: application/json)")
+            return None
+        try:
+            length = int(self.headers.get("Content-Length") or 0)
+            if length > 4096:
+                raise ValueError("too long")
+            data = json.loads(self.rfile.read(length) or b"{}")
+            if not isinstance(data, dict):
+                raise ValueError("not an object")
+            return data
+        except ValueError as exc:
+            self._error(HTTPStatus.BAD_REQUEST, f"request body is not a small JSON object: {exc}")
+            return None
+
+    # -- routes
+
+    def do_GET(self):
+        url = urlsplit(self.path)
+        params = {k: v[0] for k, v in parse_qs(url.query).items()}
+        if url.path in _STATIC_FILES:
+            if self._allowed(api=False):
+                name, ctype = _STATIC_FILES[url.path]
+                self._send(HTTPStatus.OK, (STATIC / name).read_bytes(), ctype,
+                           {"Content-Security-Policy": "default-src 'self'; img-src 'self' blob:"})
+            return
+        if url.path == "/favicon.ico":
+            self._send(HTTPStatus.NO_CONTENT, b"", "image/x-icon")
+            return
+        if not url.path.startswith("/api/"):
+            self._error(HTTPStatus.NOT_FOUND, f"no such page {url.path}")
+            return
+        if not self._allowed(api=True):
+            return
+        desk = self.server.desk
+        try:
+            if url.path == "/api/status":
+                self._json(HTTPStatus.OK, {"labeler": desk.base_id, "prefetch": desk.cfg.prefetch})
+            elif url.path == "/api/next":
+                a = desk.annotator(params.get("key", ""))
+                wait = min(max(float(params.get("wait", 0)), 0.0), _MAX_WAIT_S)
+                item = desk.current(a, wait)
+                out = {"progress": desk.progress(a)}
+                if item is None:
+                    out["waiting"] = True
+                else:
+                    out["query"] = {
+                        "query_id": item.query.query_id, "env_id": item.query.env_id,
+                        "arrived_ms": item.arrived_ns / 1e6, "rendered_ms": item.rendered_ns / 1e6,
+                        "lease_expires_ns": item.query.lease_expires_ns,
+                        "left": {"frames": item.left.frames, "fps": item.left.fps},
+                        "right": {"frames": item.right.frames, "fps": item.right.fps},
+                        "width": item.left.width, "height": item.left.height,
+                    }
+                self._json(HTTPStatus.OK, out)
+            elif url.path == "/api/clip":
+                a = desk.annotator(params.get("key", ""))
+                side = params.get("side")
+                with desk.cond:
+                    item = next((p for p in a.ready if p.query.query_id == params.get("query")), None)
+                if item is None or side not in ("left", "right"):
+                    self._error(HTTPStatus.NOT_FOUND, "no such clip among your queries")
+                else:
+                    self._send(HTTPStatus.OK, getattr(item, side).jpeg, "image/jpeg")
+                    with desk.cond:
+                        item.fetched.add(side)
+                        desk.cond.notify_all()
+            else:
+                self._error(HTTPStatus.NOT_FOUND, f"no such API {url.path}")
+        except LookupError as exc:
+            self._error(HTTPStatus.NOT_FOUND, str(exc.args[0]))
+        except ValueError as exc:
+            self._error(HTTPStatus.BAD_REQUEST, str(exc))
+
+    def do_POST(self):
+        url = urlsplit(self.path)
+        if not url.path.startswith("/api/"):
+            self._error(HTTPStatus.NOT_FOUND, f"no such API {url.path}")
+            return
+        if not self._allowed(api=True):
+            return
+        body = self._body()
+        if body is None:
+            return
+        desk = self.server.desk
+        try:
+            if url.path == "/api/join":
+                a = desk.join(str(body.get("name", "")), body.get("key"))
+                self._json(HTTPStatus.OK, {"key": a.key, "name": a.name, "labeler_id": a.labeler_id})
+            elif url.path == "/api/label":
+                a = desk.annotator(str(body.get("key", "")))
+                choice = _CHOICES.get(str(body.get("choice")))
+                if choice is None:
+                    raise ValueError(f"choice must be one of {', '.join(_CHOICES)}")
+                result = desk.answer(a, str(body.get("query_id", "")), choice)
+                self._json(HTTPStatus.OK, {**result, "progress": desk.progress(a)})
+            else:
+                self._error(HTTPStatus.NOT_FOUND, f"no such API {url.path}")
+        except PermissionError as exc:
+            self._error(HTTPStatus.CONFLICT, str(exc))
+        except LookupError as exc:
+            self._error(HTTPStatus.NOT_FOUND, str(exc.args[0]))
+        except ValueError as exc:
+            self._error(HTTPStatus.BAD_REQUEST, str(exc))
+
+
+def serve(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal) -> None:
+    """Run the page until ``stop`` is set."""
+    token = cfg.token
+    generated = False
+    if not is_loopback(cfg.host) and not token:
+        token, generated = secrets.token_urlsafe(18), True
+    desk = Desk(bus, cfg, labeler_id, stop)
+    try:
+        server = LabelingServer(desk, cfg.host, cfg.port, token)
+    except OSError as exc:
+        raise ConfigError(f"cannot serve the labeling page on {cfg.host}:{cfg.port}: {exc.strerror}; "
+                          "pick another --port (0: any free one) or --host") from None
+    desk.start()
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
+                              name="http", daemon=True)
+    thread.start()
+    shown = "127.0.0.1" if cfg.host in ("0.0.0.0", "::") else cfg.host
+    print(f"labeling page on http://{shown}:{server.port}/ (bound to {cfg.host})", flush=True)
+    if generated:
+        print(f"token (the page asks for it): {token}", flush=True)
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        with desk.cond:
+            desk.cond.notify_all()
+        server.shutdown()
+        server.server_close()

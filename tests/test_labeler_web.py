@@ -1,0 +1,163 @@
+"""The human labeling page: real headless Chromium against a real labeler and query server."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+import urllib.error
+import urllib.request
+
+import pytest
+
+from pbrl import schema as S
+from pbrl.bus import Bus
+from pbrl.config import BusConfig
+
+from conftest import free_port, wait_for_port
+from test_labeler_scripted import start_server, wait_output
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def start_page(procs, router, run_id, *extra: str):
+    """A human labeler with id ``web``; returns (process, port)."""
+    proc = procs.pbrl("labeler", "--run", run_id, "--connect", router, "--teacher", "human",
+                      "--id", "web", *extra, name="web")
+    wait_output(procs, proc, "labeling page on", 60)
+    port = int(re.search(r"labeling page on http://[^:]+:(\d+)/", procs.output(proc)).group(1))
+    wait_for_port(port)
+    return proc, port
+
+
+def request(port: int, path: str, token: str | None = None, body: dict | None = None,
+            host: str | None = None) -> tuple[int, bytes]:
+    headers = {"X-Pbrl-Token": token} if token else {}
+    if host:
+        headers["Host"] = host
+    data = None
+    if body is not None:
+        data = json.dumps(body).encode()
+        headers["Content-Type"] = "application/json"
+    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", data=data, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read()
+
+
+@pytest.mark.timeout(60)
+def test_non_loopback_bind_refuses_requests_without_the_token(procs, router, run_id):
+    port = free_port()
+    proc, _ = start_page(procs, router, run_id, "--host", "0.0.0.0", "--port", str(port))
+    token = re.search(r"token \(the page asks for it\): (\S+)", procs.output(proc)).group(1)
+
+    status, body = request(port, "/api/status")
+    assert status == 401 and b"token required" in body
+    assert request(port, "/api/status", token="wrong")[0] == 403
+    assert request(port, "/api/join", body={"name": "mallory"})[0] == 401
+    assert request(port, "/api/next?key=x&wait=0")[0] == 401
+    assert request(port, "/api/clip?key=x&query=q-0000&side=left")[0] == 401
+    assert request(port, "/api/label", body={"key": "x", "query_id": "q", "choice": "left"})[0] == 401
+    status, page = request(port, "/")   # the page shell holds no data: it asks for the token
+    assert status == 200 and b'id="token"' in page
+    status, body = request(port, "/api/status", token=token)
+    assert status == 200 and json.loads(body)["labeler"] == "web"
+    status, body = request(port, "/api/join", token=token, body={"name": "bad name!"})
+    assert status == 400 and b"name must be 1-32 letters" in body
+
+
+@pytest.mark.timeout(60)
+def test_loopback_bind_refuses_other_host_names(procs, router, run_id):
+    """A page on another site cannot reach a loopback labeler through a DNS name of its own."""
+    _, port = start_page(procs, router, run_id, "--port", "0")
+    assert request(port, "/api/status")[0] == 200
+    assert request(port, "/api/status", host=f"evil.example:{port}")[0] == 403
+    status, body = request(port, "/api/label", body={"key": "nobody", "query_id": "q", "choice": "up"})
+    assert status == 404 and b"join again" in body
+
+
+@pytest.fixture
+def chromium(tmp_path):
+    """A real headless Debian Chromium driven by playwright (never playwright's own browser)."""
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is missing: apt-get install chromium (as .ci/run does)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed: pip install playwright==1.66.0 (as .ci/run does)")
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True,
+            args=CHROMIUM_ARGS, bypass_csp=True)  # CSP forbids eval, which wait_for_function uses
+        try:
+            yield context
+        finally:
+            context.close()
+
+
+def frames_of(page, side: str, count: int = 4, pause: float = 0.3) -> list[str]:
+    out = []
+    for _ in range(count):
+        out.append(page.evaluate(f"document.getElementById('clip-{side}').toDataURL('image/png')"))
+        time.sleep(pause)
+    return out
+
+
+def join(context, url: str, name: str):
+    page = context.new_page()
+    page.goto(url)
+    page.fill("#name", name)
+    page.click("#join button[type=submit]")
+    page.wait_for_function("window.pbrl.current !== null", timeout=45_000)
+    return page
+
+
+@pytest.mark.timeout(120)
+def test_person_labels_right_in_chromium_and_the_label_reaches_the_bus(procs, router, run_id, chromium):
+    with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
+        labels = bus.subscribe(bus.topics.labels_all, S.Label)
+        start_server(procs, router, run_id, 6)
+        _, port = start_page(procs, router, run_id, "--port", "0")
+        url = f"http://127.0.0.1:{port}/"
+
+        alice = join(chromium, url, "alice")
+        shown = alice.evaluate("window.pbrl.current")
+        assert alice.evaluate("window.pbrl.labelerId") == "web.alice"
+        for side in ("left", "right"):
+            frames = frames_of(alice, side)
+            assert len(set(frames)) >= 2, f"the {side} clip is not playing"
+            size = alice.evaluate(f"[document.getElementById('clip-{side}').width,"
+                                  f" document.getElementById('clip-{side}').height]")
+            assert size == [240, 240]
+        assert alice.is_enabled("#btn-right")
+        assert "Which clip shows the better behaviour?" in alice.inner_text("main")
+
+        bob = join(chromium, url, "bob")  # a second annotator holds its own leases
+        assert bob.evaluate("window.pbrl.current.query_id") != shown["query_id"]
+
+        alice.keyboard.press("ArrowRight")
+        got = labels.get(timeout=15)
+        assert got is not None, "no label on the bus after pressing →"
+        label = got.msg
+        assert got.key == bus.topics.labels("web.alice")
+        assert (label.query_id, label.choice, label.labeler_id, label.teacher) == \
+            (shown["query_id"], S.Choice.RIGHT, "web.alice", "human")
+        assert label.model_version == 7 and label.response_time_s > 0
+
+        alice.wait_for_function("document.getElementById('status').textContent === 'Saved.'",
+                                timeout=15_000)
+        alice.wait_for_function("document.getElementById('progress').textContent"
+                                ".startsWith('you: 1 labels')", timeout=15_000)
+        alice.wait_for_function("window.pbrl.current !== null"
+                                f" && window.pbrl.current.query_id !== '{shown['query_id']}'",
+                                timeout=45_000)
+
+        bob.keyboard.press("ArrowLeft")
+        got = labels.get(timeout=15)
+        assert got is not None and (got.msg.labeler_id, got.msg.choice) == ("web.bob", S.Choice.LEFT)
+        assert got.msg.query_id != label.query_id
