@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -108,7 +108,8 @@ def dump(obj: Any) -> str:
 
 
 def from_dict(cls, values: dict[str, Any] | None, where: str):
-    """Build a (flat) config dataclass from a mapping, refusing unknown keys and bad types.
+    """Build a config dataclass from a mapping, refusing unknown keys and bad types; a field whose
+    default is itself a dataclass is read from a nested mapping.
 
     ``where`` names the section in errors, e.g. "learner.sac"."""
     values = dict(values or {})
@@ -121,7 +122,12 @@ def from_dict(cls, values: dict[str, Any] | None, where: str):
     defaults = cls()
     for name, value in values.items():
         default = getattr(defaults, name)
-        values[name] = _coerce(value, default, f"{where}.{name}")
+        if is_dataclass(default):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{name} must be a mapping of keys, not {value!r}")
+            values[name] = from_dict(type(default), value, f"{where}.{name}")
+        else:
+            values[name] = _coerce(value, default, f"{where}.{name}")
     try:
         return cls(**values)
     except (TypeError, ValueError) as exc:

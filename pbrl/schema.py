@@ -28,6 +28,8 @@ from google.protobuf.message import Message
 from pbrl.proto.pbrl_pb2 import (  # noqa: F401  (re-exported: the message types live here)
     Array,
     Choice,
+    Credit,
+    FlowControl,
     Header,
     Label,
     LabelAck,
@@ -52,6 +54,7 @@ SCHEMAS: dict[str, tuple[type[Message], int, int]] = {
     for cls in (
         TrajectoryChunk,
         PolicyWeights,
+        FlowControl,
         RewardModelSnapshot,
         RewardPredictRequest,
         RewardPredictReply,

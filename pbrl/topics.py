@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from google.protobuf.message import Message
 
 from pbrl.schema import (
+    FlowControl,
     Label,
     LabelAck,
     Metrics,
@@ -32,6 +33,7 @@ TOPIC_SCHEMAS: dict[str, type[Message]] = {
     "traj/*": TrajectoryChunk,
     "policy/weights": PolicyWeights,
     "policy/latest": PolicyWeights,
+    "flow/credits": FlowControl,
     "reward/model": RewardModelSnapshot,
     "reward/latest": RewardModelSnapshot,
     "reward/predict": RewardPredictReply,
@@ -121,6 +123,10 @@ class Topics:
     @property
     def policy_latest(self) -> str:
         return self.key("policy/latest")
+
+    @property
+    def flow_credits(self) -> str:
+        return self.key("flow/credits")
 
     @property
     def reward_model(self) -> str:

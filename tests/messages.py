@@ -30,6 +30,10 @@ def examples(seed: int = 0) -> dict[str, S.Message]:
     S.pack_named({"actor.0.weight": rng.standard_normal((256, 17), dtype=np.float32),
                   "actor.0.bias": np.zeros(256, np.float32)}, weights.tensors)
 
+    credits = S.FlowControl(window_chunks=8)
+    credits.credits.add(source_id="actor-0", incarnation=77, granted_seq=1280)
+    credits.credits.add(source_id="actor-1", incarnation=78, granted_seq=640)
+
     model = S.RewardModelSnapshot(version=3, spec_json='{"members": 3}', norm_mean=0.25,
                                   norm_std=1.5, num_labels=200, heldout_accuracy=0.91)
     S.pack_named({f"member{i}.0.weight": rng.standard_normal((64, 23), dtype=np.float32)
@@ -67,6 +71,7 @@ def examples(seed: int = 0) -> dict[str, S.Message]:
     return {
         "traj/actor-0": chunk,
         "policy/weights": weights,
+        "flow/credits": credits,
         "reward/model": model,
         "reward/predict": request,   # the request travels as a query payload
         "reward/predict#reply": reply,

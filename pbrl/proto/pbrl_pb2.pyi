@@ -118,6 +118,28 @@ class PolicyWeights(_message.Message):
     end: int
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., version: _Optional[int] = ..., algo: _Optional[str] = ..., spec_json: _Optional[str] = ..., tensors: _Optional[_Iterable[_Union[NamedArray, _Mapping]]] = ..., learner_step: _Optional[int] = ..., env_steps: _Optional[int] = ..., end: _Optional[int] = ...) -> None: ...
 
+class FlowControl(_message.Message):
+    __slots__ = ("header", "window_chunks", "credits", "end")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    WINDOW_CHUNKS_FIELD_NUMBER: _ClassVar[int]
+    CREDITS_FIELD_NUMBER: _ClassVar[int]
+    END_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    window_chunks: int
+    credits: _containers.RepeatedCompositeFieldContainer[Credit]
+    end: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., window_chunks: _Optional[int] = ..., credits: _Optional[_Iterable[_Union[Credit, _Mapping]]] = ..., end: _Optional[int] = ...) -> None: ...
+
+class Credit(_message.Message):
+    __slots__ = ("source_id", "incarnation", "granted_seq")
+    SOURCE_ID_FIELD_NUMBER: _ClassVar[int]
+    INCARNATION_FIELD_NUMBER: _ClassVar[int]
+    GRANTED_SEQ_FIELD_NUMBER: _ClassVar[int]
+    source_id: str
+    incarnation: int
+    granted_seq: int
+    def __init__(self, source_id: _Optional[str] = ..., incarnation: _Optional[int] = ..., granted_seq: _Optional[int] = ...) -> None: ...
+
 class RewardModelSnapshot(_message.Message):
     __slots__ = ("header", "version", "spec_json", "tensors", "norm_mean", "norm_std", "num_labels", "heldout_accuracy", "end")
     HEADER_FIELD_NUMBER: _ClassVar[int]

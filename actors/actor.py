@@ -1,0 +1,250 @@
+"""The actor: steps N gymnasium environments with the newest policy it holds and publishes one
+fixed-length TrajectoryChunk per environment every ``chunk_steps`` steps.
+
+Per step t of an environment a chunk holds obs[t], action[t], the env's own reward, the
+terminated/truncated flags, the MuJoCo state (qpos, qvel, time) at obs[t], the episode id and
+step, and the policy version that acted (-1 for random actions); for PPO the action's
+log-probability. The next observation of a transition is obs[t+1] inside the chunk, and is stored
+explicitly (next_obs, next_obs_step) where the episode ended or the chunk ends.
+
+Backpressure: the learner's FlowControl grants the chunk sequence numbers this actor may publish;
+the actor waits at the end of a round of chunks until the next one is granted.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from pbrl import schema as S
+from pbrl.bus import Bus
+from pbrl.policy_nets import act, from_message
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ActorConfig:
+    env: str = "HalfCheetah-v5"
+    num_envs: int = 1
+    chunk_steps: int = 64
+    seed: int = 0
+    seed_steps: int = 0          # random actions for this actor's first steps (SAC warm-up)
+    window_chunks: int = 0       # chunks granted before the learner says otherwise (0: 4 per env)
+    max_steps: int = 0           # stop after this many env steps (0: run until stopped)
+    torch_threads: int = 1
+    metrics_interval_s: float = 2.0
+
+
+def mujoco_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(qpos, qvel, time) of a MuJoCo env, None for any other env."""
+    u = env.unwrapped
+    data = getattr(u, "data", None)
+    if data is None or not hasattr(data, "qpos"):
+        return None
+    return data.qpos.copy(), data.qvel.copy(), float(data.time)
+
+
+class _EnvTrack:
+    """One environment's episode bookkeeping and the chunk being filled."""
+
+    def __init__(self, env: gym.Env, index: int, seed: int):
+        self.env = env
+        self.index = index
+        self.obs, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        self.episode_id = 0
+        self.episode_step = 0
+        self.episode_return = 0.0
+        self.clear()
+
+    def clear(self) -> None:
+        self.rows: dict[str, list] = {k: [] for k in (
+            "obs", "action", "env_reward", "terminated", "truncated", "episode_id", "episode_step",
+            "policy_version", "qpos", "qvel", "sim_time", "log_prob")}
+        self.next_obs: list[np.ndarray] = []
+        self.next_obs_step: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.rows["obs"])
+
+
+class Actor:
+    def __init__(self, bus: Bus, cfg: ActorConfig):
+        self.bus = bus
+        self.cfg = cfg
+        torch.set_num_threads(cfg.torch_threads)
+        self.tracks = []
+        for i in range(cfg.num_envs):
+            env = gym.make(cfg.env)
+            self.tracks.append(_EnvTrack(env, i, cfg.seed * 1000 + i))
+        self.window = cfg.window_chunks or 4 * cfg.num_envs
+        self.granted_seq = self.window
+        self.policy = None
+        self.spec = None
+        self.policy_version = -1
+        self.steps = 0
+        self.episode_returns: list[float] = []
+        self._chunks = bus.publisher(bus.topics.traj(bus.process_id))
+        self._metrics = bus.publisher(bus.topics.metrics(bus.process_id))
+        self._weights = bus.subscribe(bus.topics.policy_weights, S.PolicyWeights, capacity=2, ring=True)
+        self._credits = bus.subscribe(bus.topics.flow_credits, S.FlowControl, capacity=4, ring=True)
+
+    # -- inputs
+
+    def fetch_latest_policy(self) -> None:
+        """A late joiner asks the learner for its current weights."""
+        for reply in self.bus.query(self.bus.topics.policy_latest, S.PolicyWeights, timeout=3.0):
+            self._take_weights(reply.msg)
+
+    def _take_weights(self, msg: S.PolicyWeights) -> None:
+        if self.policy is not None and msg.version <= self.policy_version:
+            return
+        self.policy, self.spec = from_message(msg, self.policy)
+        self.policy_version = int(msg.version)
+        log.debug("policy version %d", self.policy_version)
+
+    def poll(self) -> None:
+        for got in self._weights.drain():
+            self._take_weights(got.msg)
+        for got in self._credits.drain():
+            self._take_credit(got.msg)
+
+    def _take_credit(self, msg: S.FlowControl) -> None:
+        if msg.window_chunks:
+            self.window = int(msg.window_chunks)
+        for credit in msg.credits:
+            if credit.source_id == self.bus.process_id and credit.incarnation == self.bus.incarnation:
+                self.granted_seq = int(credit.granted_seq)
+                return
+        # the learner has none of our chunks (they were lost, or it restarted): a fresh window
+        self.granted_seq = max(self.granted_seq, self._chunks.seq + self.window)
+
+    @property
+    def needs_policy(self) -> bool:
+        """PPO cannot act without its policy's log-probabilities; SAC acts randomly first."""
+        return self.policy is None and self.cfg.seed_steps <= self.steps
+
+    @property
+    def blocked(self) -> bool:
+        """At the start of a round of chunks, the next chunk must be granted."""
+        return len(self.tracks[0]) == 0 and self._chunks.seq >= self.granted_seq
+
+    # -- stepping
+
+    def step(self) -> None:
+        """One step of every environment; publishes the chunks that are full."""
+        obs = np.stack([t.obs for t in self.tracks]).astype(np.float32)
+        random = self.policy is None or self.steps < self.cfg.seed_steps
+        if random:
+            actions = [t.env.action_space.sample() for t in self.tracks]
+            log_probs = np.zeros(len(self.tracks), np.float32)
+            version = -1
+        else:
+            with set_exploration_type(ExplorationType.RANDOM):
+                batch, log_probs = act(self.policy, obs)
+            actions = list(batch)
+            version = self.policy_version
+        for track, a, lp in zip(self.tracks, actions, log_probs):
+            self._step_one(track, a, float(lp), version)
+        self.steps += len(self.tracks)
+        if len(self.tracks[0]) >= self.cfg.chunk_steps:
+            for track in self.tracks:
+                self._publish(track)
+
+    def _step_one(self, track: _EnvTrack, action, log_prob: float, version: int) -> None:
+        state = mujoco_state(track.env)
+        env_action = action
+        if isinstance(track.env.action_space, gym.spaces.Box):
+            env_action = np.clip(action, track.env.action_space.low, track.env.action_space.high)
+        next_obs, reward, terminated, truncated, _ = track.env.step(env_action)
+        rows = track.rows
+        rows["obs"].append(track.obs)
+        rows["action"].append(action)
+        rows["env_reward"].append(reward)
+        rows["terminated"].append(terminated)
+        rows["truncated"].append(truncated)
+        rows["episode_id"].append(track.episode_id)
+        rows["episode_step"].append(track.episode_step)
+        rows["policy_version"].append(version)
+        rows["log_prob"].append(log_prob)
+        if state is not None:
+            rows["qpos"].append(state[0])
+            rows["qvel"].append(state[1])
+            rows["sim_time"].append(state[2])
+        track.episode_return += float(reward)
+        track.episode_step += 1
+        done = terminated or truncated
+        if done or len(track) == self.cfg.chunk_steps:
+            track.next_obs.append(next_obs)
+            track.next_obs_step.append(len(track) - 1)
+        if done:
+            self.episode_returns.append(track.episode_return)
+            track.episode_id += 1
+            track.episode_step = 0
+            track.episode_return = 0.0
+            track.obs, _ = track.env.reset()
+        else:
+            track.obs = next_obs
+
+    def _publish(self, track: _EnvTrack) -> None:
+        r = track.rows
+        chunk = S.TrajectoryChunk(env_id=self.cfg.env, env_index=track.index)
+        S.pack(np.asarray(r["obs"], np.float32), chunk.obs)
+        discrete = isinstance(track.env.action_space, gym.spaces.Discrete)
+        S.pack(np.asarray(r["action"], np.int64 if discrete else np.float32), chunk.action)
+        S.pack(np.asarray(r["env_reward"], np.float32), chunk.env_reward)
+        S.pack(np.asarray(r["terminated"], bool), chunk.terminated)
+        S.pack(np.asarray(r["truncated"], bool), chunk.truncated)
+        S.pack(np.asarray(r["episode_id"], np.int64), chunk.episode_id)
+        S.pack(np.asarray(r["episode_step"], np.int64), chunk.episode_step)
+        S.pack(np.asarray(r["policy_version"], np.int64), chunk.policy_version)
+        S.pack(np.asarray(track.next_obs_step, np.int64), chunk.next_obs_step)
+        S.pack(np.asarray(track.next_obs, np.float32), chunk.next_obs)
+        if r["qpos"]:
+            S.pack(np.asarray(r["qpos"], np.float64), chunk.qpos)
+            S.pack(np.asarray(r["qvel"], np.float64), chunk.qvel)
+            S.pack(np.asarray(r["sim_time"], np.float64), chunk.sim_time)
+        if self.spec is not None and self.spec.algo == "ppo":
+            S.pack(np.asarray(r["log_prob"], np.float32), chunk.log_prob)
+        self._chunks.put(chunk)
+        track.clear()
+
+    def publish_metrics(self, steps_per_s: float) -> None:
+        m = S.Metrics(role="actor", step=self.steps)
+        values = {"env_steps": self.steps, "env_steps_per_s": steps_per_s,
+                  "policy_version": self.policy_version, "episodes": len(self.episode_returns),
+                  "chunks": self._chunks.seq, "granted_chunks": self.granted_seq}
+        if self.episode_returns:
+            values["train_return"] = float(np.mean(self.episode_returns[-10:]))
+        m.values.update(values)
+        self._metrics.put(m)
+
+    def run(self, stop) -> None:
+        self.fetch_latest_policy()
+        last_t, last_steps = time.monotonic(), 0
+        while not stop.is_set():
+            if self.cfg.max_steps and self.steps >= self.cfg.max_steps:
+                break
+            self.poll()
+            if self.needs_policy:
+                got = self._weights.get(timeout=0.1)
+                if got is not None:
+                    self._take_weights(got.msg)
+                continue
+            if self.blocked:
+                got = self._credits.get(timeout=0.05)
+                if got is not None:
+                    self._take_credit(got.msg)
+                continue
+            self.step()
+            now = time.monotonic()
+            if now - last_t >= self.cfg.metrics_interval_s:
+                self.publish_metrics((self.steps - last_steps) / (now - last_t))
+                last_t, last_steps = now, self.steps

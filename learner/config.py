@@ -1,0 +1,80 @@
+"""The learner's hyperparameters: one typed place per algorithm.
+
+YAML section ``learner:`` holds LearnerConfig keys plus ``sac:`` and ``ppo:`` sub-sections:
+
+    learner:
+      algo: sac
+      env: HalfCheetah-v5
+      total_env_steps: 100000
+      sac: {batch_size: 256, utd_ratio: 1.0}
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pbrl.config import ConfigError
+
+
+@dataclass
+class SACConfig:
+    """Defaults that work on MuJoCo locomotion (Haarnoja et al. 2018; CleanRL's sac_continuous)."""
+
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    batch_size: int = 256
+    lr: float = 3e-4                 # actor and critics
+    alpha_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    buffer_size: int = 1_000_000
+    learning_starts: int = 5000      # env steps in the buffer before the first update
+    utd_ratio: float = 1.0           # gradient updates per env step, held by the learner
+    alpha_init: float = 1.0
+    target_entropy: float | None = None  # None: -action_dim
+
+
+@dataclass
+class PPOConfig:
+    """CleanRL's ppo_continuous_action defaults for MuJoCo."""
+
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    lr: float = 3e-4
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_epsilon: float = 0.2
+    epochs: int = 10
+    minibatch_size: int = 64
+    rollout_steps: int = 2048        # env steps (all actors) per policy update
+    entropy_coeff: float = 0.0
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 0.5
+    normalize_advantage: bool = True
+    max_policy_lag: int = 1          # chunks acted by a policy more than this many versions old are discarded
+
+
+@dataclass
+class LearnerConfig:
+    algo: str = "sac"
+    env: str = "HalfCheetah-v5"
+    reward: str = "env"              # env: the environment's own reward (true-reward baseline);
+                                     # model: the reward service's newest model, evaluated here
+    relabel: str = "buffer"          # SAC in model mode: relabel the whole buffer on each new
+                                     # version (PEBBLE), or stale transitions at "sample" time
+    seed: int = 0
+    total_env_steps: int = 0         # stop after consuming this many env steps (0: run until stopped)
+    publish_every_updates: int = 100 # SAC: weights go out every this many gradient updates
+    eval_every_steps: int = 10_000   # evaluation episodes on the true reward every N env steps
+    eval_episodes: int = 5
+    window_chunks: int = 8           # chunks of one actor waiting in the learner at most
+    metrics_interval_s: float = 2.0
+    torch_threads: int = 1
+    sac: SACConfig = field(default_factory=SACConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self):
+        if self.algo not in ("sac", "ppo"):
+            raise ConfigError(f"learner.algo {self.algo!r} must be sac or ppo")
+        if self.reward not in ("env", "model"):
+            raise ConfigError(f"learner.reward {self.reward!r} must be env or model")
+        if self.relabel not in ("buffer", "sample"):
+            raise ConfigError(f"learner.relabel {self.relabel!r} must be buffer or sample")

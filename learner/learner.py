@@ -1,0 +1,281 @@
+"""The learner process: consumes trajectory chunks, trains SAC or PPO, publishes weights.
+
+Flow control. Chunks wait in a queue until the algorithm takes them: SAC inserts a chunk into its
+replay buffer only while the update-to-data ratio allows (updates >= utd * (steps -
+learning_starts)), so the ratio is held however fast the actors run; PPO takes chunks into its
+rollout batch. On ``flow/credits`` the learner grants each actor the chunk sequence numbers it may
+publish: at most ``window_chunks`` of an actor's chunks wait here, so memory stays bounded.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from learner.config import LearnerConfig
+from learner.rewards import RewardModelSource, relabel_buffer, relabel_stale
+from learner.transitions import chunk_to_transitions
+from pbrl import schema as S
+from pbrl.bus import Bus
+from pbrl.policy_nets import act, spec_for_env, to_message
+
+log = logging.getLogger(__name__)
+
+
+def evaluate(policy, env_id: str, episodes: int, seed: int) -> float:
+    """Mean return of the deterministic policy over ``episodes`` on the environment's reward."""
+    env = gym.make(env_id)
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, total = False, 0.0
+        while not done:
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                action, _ = act(policy, np.asarray(obs, np.float32).reshape(1, -1))
+            a = action[0]
+            if isinstance(env.action_space, gym.spaces.Box):
+                a = np.clip(a, env.action_space.low, env.action_space.high)
+            obs, reward, terminated, truncated, _ = env.step(a)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns))
+
+
+class Learner:
+    def __init__(self, bus: Bus, cfg: LearnerConfig):
+        self.bus = bus
+        self.cfg = cfg
+        torch.set_num_threads(cfg.torch_threads)
+        probe = gym.make(cfg.env)
+        hidden = cfg.sac.hidden if cfg.algo == "sac" else cfg.ppo.hidden
+        self.spec = spec_for_env(probe, cfg.algo, hidden)
+        probe.close()
+        if cfg.algo == "sac":
+            from learner.sac import SAC
+
+            self.algo = SAC(self.spec, cfg.sac, cfg.seed)
+        else:
+            from learner.ppo import PPO
+
+            self.algo = PPO(self.spec, cfg.ppo, cfg.seed, cfg.total_env_steps)
+        self.rewards = RewardModelSource(bus) if cfg.reward == "model" else None
+        self.relabeled = 0              # transitions relabeled by newer reward models
+        self.version = 0
+        self.env_steps = 0              # steps taken into training (buffer or rollout)
+        self.discarded_steps = 0        # PPO: steps acted by a too old policy
+        self.pending: collections.deque = collections.deque()
+        self.rollout: list = []
+        self.last_seq: dict[tuple[str, int], int] = {}       # per actor: last chunk received
+        self.waiting: dict[tuple[str, int], int] = collections.defaultdict(int)  # chunks pending
+        self.lags: collections.deque = collections.deque(maxlen=64)
+        self.last_losses: dict[str, float] = {}
+        self.last_eval: float | None = None
+        self.next_eval = 0  # the first evaluation is of the initial policy
+        self.train_returns: collections.deque = collections.deque(maxlen=20)
+        self._episode_acc: dict[tuple[str, int], float] = collections.defaultdict(float)
+        self._updates_at_publish = 0
+        self._chunks = bus.subscribe(bus.topics.traj_all, S.TrajectoryChunk, capacity=64)
+        self._latest = bus.serve(bus.topics.policy_latest)
+        self._weights = bus.publisher(bus.topics.policy_weights)
+        self._credits = bus.publisher(bus.topics.flow_credits)
+        self._metrics = bus.publisher(bus.topics.metrics(bus.process_id))
+        self._credits_dirty = True
+        self._last_credit_t = 0.0
+
+    # -- bus
+
+    def weights_message(self) -> S.PolicyWeights:
+        return to_message(self.algo.policy, self.spec, self.version,
+                          learner_step=self.updates, env_steps=self.env_steps)
+
+    def publish_weights(self) -> None:
+        self._weights.put(self.weights_message())
+        self._updates_at_publish = self.updates
+
+    @property
+    def updates(self) -> int:
+        return self.algo.updates if self.cfg.algo == "sac" else self.algo.iterations
+
+    def serve_queries(self) -> None:
+        while (query := self._latest.get(timeout=0)) is not None:
+            self.bus.reply(query, self.weights_message())
+            query.drop()
+
+    def publish_credits(self, force: bool = False) -> None:
+        now = time.monotonic()
+        since = now - self._last_credit_t
+        # on change (at most 50 Hz), and every half second for actors the learner has not heard of
+        if not (force or (self._credits_dirty and since > 0.02) or since > 0.5):
+            return
+        window = self.cfg.window_chunks
+        msg = S.FlowControl(window_chunks=window)
+        for key, seq in self.last_seq.items():
+            granted = seq + 1 + max(0, window - self.waiting[key])
+            msg.credits.add(source_id=key[0], incarnation=key[1], granted_seq=granted)
+        self._credits.put(msg)
+        self._credits_dirty = False
+        self._last_credit_t = now
+
+    def receive(self, wait_s: float = 0.0) -> None:
+        got = self._chunks.drain(64)
+        if not got and wait_s:
+            item = self._chunks.get(timeout=wait_s)
+            got = [item] if item is not None else []
+        for item in got:
+            try:
+                td = chunk_to_transitions(item.msg, item.key)
+            except S.MessageError as exc:
+                log.warning("dropping chunk: %s", exc)
+                continue
+            h = item.msg.header
+            key = (h.source_id, h.incarnation)
+            self.pending.append((key, item.msg.env_index, td))
+            self.last_seq[key] = max(self.last_seq.get(key, -1), int(h.seq))
+            self.waiting[key] += 1
+            self._credits_dirty = True
+
+    # -- taking chunks
+
+    def _track_returns(self, key, env_index: int, td) -> None:
+        acc_key = (key[0], env_index)
+        rewards = td["env_reward"].numpy()
+        done = td["next", "done"].squeeze(-1).numpy()
+        start = 0
+        for t in np.flatnonzero(done):
+            self._episode_acc[acc_key] += float(rewards[start:t + 1].sum())
+            self.train_returns.append(self._episode_acc.pop(acc_key))
+            start = t + 1
+        self._episode_acc[acc_key] += float(rewards[start:].sum())
+
+    def _take(self) -> bool:
+        """Move pending chunks into training as far as the algorithm allows."""
+        moved = False
+        while self.pending:
+            key, env_index, td = self.pending[0]
+            if self.rewards is not None:
+                td = self.rewards.label(td)
+            if self.cfg.algo == "sac":
+                sac = self.cfg.sac
+                if self.env_steps >= sac.learning_starts and \
+                        self.algo.updates < sac.utd_ratio * (self.env_steps - sac.learning_starts):
+                    break  # the UTD ratio wants more updates before more data
+                self.algo.add(td)
+            else:
+                versions = td["policy_version"]
+                if int(versions.min()) < self.version - self.cfg.ppo.max_policy_lag:
+                    self.discarded_steps += td.shape[0]
+                else:
+                    self.rollout.append(td)
+            self.pending.popleft()
+            self._track_returns(key, env_index, td)
+            acted = td["policy_version"][td["policy_version"] >= 0]
+            if acted.numel():
+                self.lags.append(float(self.version - acted.float().mean()))
+            self.env_steps += td.shape[0]
+            self.waiting[key] -= 1
+            self._credits_dirty = True
+            moved = True
+        return moved
+
+    # -- training
+
+    def take_reward_model(self) -> None:
+        """A new reward-model version: PEBBLE relabels the whole replay buffer with it."""
+        if self.rewards is None or not self.rewards.poll():
+            return
+        if self.cfg.algo == "sac" and self.cfg.relabel == "buffer":
+            started = time.monotonic()
+            n = relabel_buffer(self.algo.buffer, self.rewards)
+            self.relabeled += n
+            log.info("relabeled %d transitions with reward model v%d in %.2f s", n,
+                     self.rewards.version, time.monotonic() - started)
+
+    def _train(self) -> bool:
+        if self.cfg.algo == "sac":
+            sac = self.cfg.sac
+            due = sac.utd_ratio * (self.env_steps - sac.learning_starts)
+            if self.env_steps < sac.learning_starts or self.algo.updates >= due:
+                return False
+            lazy = self.rewards is not None and self.cfg.relabel == "sample"
+            self.last_losses = self.algo.update(
+                (lambda batch: relabel_stale(batch, self.rewards)) if lazy else None)
+            if self.algo.updates - self._updates_at_publish >= self.cfg.publish_every_updates:
+                self.version += 1
+                self.publish_weights()
+            return True
+        if sum(td.shape[0] for td in self.rollout) < self.cfg.ppo.rollout_steps:
+            return False
+        self.last_losses = self.algo.update(self.rollout)
+        self.rollout = []
+        self.version += 1
+        self.publish_weights()
+        return True
+
+    def metrics(self, updates_per_s: float, steps_per_s: float) -> None:
+        m = S.Metrics(role="learner", step=self.env_steps)
+        values = {"env_steps": self.env_steps, "updates": self.updates, "policy_version": self.version,
+                  "updates_per_s": updates_per_s, "env_steps_per_s": steps_per_s,
+                  "pending_chunks": len(self.pending), "discarded_steps": self.discarded_steps,
+                  **self.last_losses}
+        if self.lags:
+            values["policy_lag"] = float(np.mean(self.lags))
+        if self.train_returns:
+            values["train_return"] = float(np.mean(self.train_returns))
+        if self.last_eval is not None:
+            values["eval_return"] = self.last_eval
+        if self.rewards is not None:
+            values["reward_model_version"] = self.rewards.version
+            values["relabeled_transitions"] = self.relabeled
+        m.values.update(values)
+        self._metrics.put(m)
+
+    def maybe_evaluate(self) -> None:
+        if self.cfg.eval_every_steps and self.env_steps >= self.next_eval:
+            self.next_eval += self.cfg.eval_every_steps
+            self.last_eval = evaluate(self.algo.policy, self.cfg.env, self.cfg.eval_episodes,
+                                      seed=10_000 + self.cfg.seed)
+            log.info("env steps %d: eval return %.1f", self.env_steps, self.last_eval)
+            self.metrics(0.0, 0.0)
+
+    def run(self, stop) -> None:
+        self.publish_weights()
+        last_t, last_updates, last_steps = time.monotonic(), 0, 0
+        done = False
+        while not stop.is_set() and not done:
+            self.receive()
+            self.serve_queries()
+            self.take_reward_model()
+            self._take()
+            self.publish_credits()
+            if not self._train() and not self.pending:
+                self.receive(wait_s=0.01)  # idle: wait for data instead of spinning
+            self.maybe_evaluate()
+            done = bool(self.cfg.total_env_steps) and self.env_steps >= self.cfg.total_env_steps \
+                and not self._owes_updates()
+            now = time.monotonic()
+            if now - last_t >= self.cfg.metrics_interval_s:
+                self.metrics((self.updates - last_updates) / (now - last_t),
+                             (self.env_steps - last_steps) / (now - last_t))
+                last_t, last_updates, last_steps = now, self.updates, self.env_steps
+        if done:
+            self.last_eval = evaluate(self.algo.policy, self.cfg.env, self.cfg.eval_episodes,
+                                      seed=10_000 + self.cfg.seed)
+            log.info("finished at %d env steps: eval return %.1f", self.env_steps, self.last_eval)
+        self.version += 1
+        self.publish_weights()
+        self.metrics(0.0, 0.0)
+
+    def _owes_updates(self) -> bool:
+        if self.cfg.algo != "sac":
+            return False
+        sac = self.cfg.sac
+        return self.env_steps >= sac.learning_starts and \
+            self.algo.updates < sac.utd_ratio * (self.env_steps - sac.learning_starts)

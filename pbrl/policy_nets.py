@@ -1,0 +1,131 @@
+"""The policy network, shared by the actors (inference) and the learner (training).
+
+A policy is a torchrl ``ProbabilisticActor`` reading ``observation`` and writing ``action`` (and
+``action_log_prob``), built from a :class:`PolicySpec` that travels as JSON in every
+``PolicyWeights`` message, so an actor rebuilds exactly the learner's network:
+
+- SAC, continuous actions: MLP -> (loc, scale) -> TanhNormal squashed into the action bounds.
+- PPO, continuous actions: MLP -> loc, state-independent scale -> IndependentNormal (the env
+  clips to its bounds, as CleanRL's PPO does).
+- PPO, discrete actions: MLP -> logits -> Categorical.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import MLP, IndependentNormal, NormalParamExtractor, ProbabilisticActor, TanhNormal
+
+from pbrl import schema as S
+
+ALGOS = ("sac", "ppo")
+
+
+@dataclass
+class PolicySpec:
+    algo: str
+    obs_dim: int
+    act_dim: int               # action size; for discrete actions, the number of actions
+    discrete: bool = False
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    action_low: list[float] = field(default_factory=list)
+    action_high: list[float] = field(default_factory=list)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "PolicySpec":
+        return cls(**json.loads(text))
+
+
+def spec_for_env(env: gym.Env, algo: str, hidden: list[int]) -> PolicySpec:
+    if algo not in ALGOS:
+        raise ValueError(f"algo {algo!r} is not one of {', '.join(ALGOS)}")
+    obs_space, act_space = env.observation_space, env.action_space
+    if not isinstance(obs_space, gym.spaces.Box):
+        raise ValueError(f"observation space {obs_space} is not a Box: pbrl needs vector observations")
+    obs_dim = int(np.prod(obs_space.shape))
+    if isinstance(act_space, gym.spaces.Discrete):
+        if algo == "sac":
+            raise ValueError(f"SAC needs continuous actions; {env.spec.id if env.spec else env} has "
+                             f"{act_space}: use --algo ppo")
+        return PolicySpec(algo, obs_dim, int(act_space.n), True, list(hidden))
+    if not isinstance(act_space, gym.spaces.Box):
+        raise ValueError(f"action space {act_space} is neither Box nor Discrete")
+    return PolicySpec(algo, obs_dim, int(np.prod(act_space.shape)), False, list(hidden),
+                      [float(x) for x in act_space.low.reshape(-1)],
+                      [float(x) for x in act_space.high.reshape(-1)])
+
+
+class _StateIndependentScale(nn.Module):
+    """loc from the trunk; scale = exp(log_std), one learned number per action dimension."""
+
+    def __init__(self, trunk: nn.Module, act_dim: int):
+        super().__init__()
+        self.trunk = trunk
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.trunk(obs)
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+def build_policy(spec: PolicySpec) -> ProbabilisticActor:
+    if spec.discrete:
+        net = MLP(in_features=spec.obs_dim, out_features=spec.act_dim, num_cells=spec.hidden,
+                  activation_class=nn.Tanh)
+        module = TensorDictModule(net, in_keys=["observation"], out_keys=["logits"])
+        return ProbabilisticActor(module, in_keys=["logits"], out_keys=["action"],
+                                  distribution_class=torch.distributions.Categorical,
+                                  return_log_prob=True)
+    low = torch.tensor(spec.action_low, dtype=torch.float32)
+    high = torch.tensor(spec.action_high, dtype=torch.float32)
+    if spec.algo == "sac":
+        net = nn.Sequential(
+            MLP(in_features=spec.obs_dim, out_features=2 * spec.act_dim, num_cells=spec.hidden,
+                activation_class=nn.ReLU),
+            NormalParamExtractor(),
+        )
+        module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+        return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+                                  distribution_kwargs={"low": low, "high": high},
+                                  return_log_prob=True)
+    trunk = MLP(in_features=spec.obs_dim, out_features=spec.act_dim, num_cells=spec.hidden,
+                activation_class=nn.Tanh)
+    module = TensorDictModule(_StateIndependentScale(trunk, spec.act_dim), in_keys=["observation"],
+                              out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=IndependentNormal,
+                              return_log_prob=True)
+
+
+def act(policy: ProbabilisticActor, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Actions and their log-probabilities for a batch of observations [N, obs_dim].
+
+    Samples or takes the mode according to torchrl's current exploration type."""
+    with torch.no_grad():
+        td = policy(TensorDict({"observation": torch.as_tensor(obs, dtype=torch.float32)},
+                               batch_size=[obs.shape[0]]))
+    return td["action"].numpy(), td["action_log_prob"].numpy()
+
+
+def to_message(policy: nn.Module, spec: PolicySpec, version: int, **fields) -> S.PolicyWeights:
+    msg = S.PolicyWeights(version=version, algo=spec.algo, spec_json=spec.to_json(), **fields)
+    S.pack_named({k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}, msg.tensors)
+    return msg
+
+
+def from_message(msg: S.PolicyWeights, policy: nn.Module | None = None) -> tuple[nn.Module, PolicySpec]:
+    """Rebuild (or update in place) a policy from a PolicyWeights message."""
+    spec = PolicySpec.from_json(msg.spec_json)
+    policy = policy if policy is not None else build_policy(spec)
+    tensors = {k: torch.from_numpy(np.array(v)) for k, v in S.unpack_named(msg.tensors).items()}
+    policy.load_state_dict(tensors)
+    return policy, spec
