@@ -9,15 +9,19 @@ numpy -> bytes -> numpy round trip (pack, encode, decode, unpack every array). G
 from __future__ import annotations
 
 import argparse
-import json
-import platform
+import os
 import statistics
+import sys
 import time
 
-import numpy as np
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
-from pbrl import schema as S
-from pbrl.loadgen import make_chunk
+import numpy as np  # noqa: E402
+
+from bench._common import machine, report  # noqa: E402
+from pbrl import schema as S  # noqa: E402
+from pbrl.loadgen import make_chunk  # noqa: E402
 
 FIELDS = ("obs", "action", "env_reward", "terminated", "truncated", "episode_id", "episode_step",
           "policy_version", "next_obs_step", "next_obs", "qpos", "qvel", "sim_time")
@@ -72,13 +76,9 @@ def main() -> None:
         "encode_decode_MBps": round(measure(wire, len(payload)), 1),
         "numpy_round_trip_MBps": round(measure(full, len(payload)), 1),
         "goal_MBps": 300,
-        "machine": f"{platform.node()} {platform.processor() or platform.machine()}",
+        "machine": machine(),
     }
-    for k, v in result.items():
-        print(f"{k:24} {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+    report(result, args.json)
 
 
 if __name__ == "__main__":

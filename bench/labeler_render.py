@@ -18,10 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,15 +28,13 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path[:1] = [str(REPO)]  # the repository root, not bench/ (see bench/_common.py)
+
+from bench._common import free_port, machine  # noqa: E402
+
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Stack:
@@ -147,7 +143,7 @@ def main() -> int:
         "person_wait_ms_median": round(statistics.median(waits), 1),
         "person_wait_ms_max": round(max(waits), 1),
         "think_s": args.think,
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "machine": machine(),
     }
     print(f"240x240, H={args.horizon}: query arrival -> both clips ready in the page: median "
           f"{result['arrival_to_ready_ms_median']} ms (min {result['arrival_to_ready_ms_min']}, "

@@ -14,22 +14,18 @@ import argparse
 import collections
 import json
 import os
-import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from pbrl.logfile import LogReader
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from bench._common import free_port, machine, report  # noqa: E402
+from pbrl.logfile import LogReader  # noqa: E402
 
 
 def main() -> None:
@@ -96,14 +92,10 @@ def main() -> None:
         "sustained_MBps": round(nbytes / span / 1e6, 1),
         "file_MB": round(out.stat().st_size / 1e6, 1),
         "goal_MBps": 100,
-        "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cores",
+        "machine": machine(),
     }
     out.unlink()
-    for k, v in result.items():
-        print(f"{k:18} {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+    report(result, args.json)
 
 
 if __name__ == "__main__":

@@ -14,11 +14,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,9 +27,9 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-# run as a script, this file (bench/reward_service.py) would shadow the reward_service package
-sys.path[:1] = [str(REPO)]
+sys.path[:1] = [str(REPO)]  # the repository root, not bench/ (see bench/_common.py)
 
+from bench._common import free_port, machine, report, wait_for_port  # noqa: E402
 from pbrl import schema as S  # noqa: E402
 from pbrl.bus import Bus  # noqa: E402
 from pbrl.config import BusConfig  # noqa: E402
@@ -45,22 +42,6 @@ from reward_service.store import StateStore  # noqa: E402
 from reward_service.training import PairData, fit, preference_probs, segment_inputs  # noqa: E402
 
 OBS, ACT, H = 17, 6, 50
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"no router on port {port}")
 
 
 def bench_predict(requests: int, batch: int = 10_000) -> dict:
@@ -193,12 +174,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     result = {**bench_predict(args.requests), **bench_acquisition(), **bench_training(),
-              "torch_threads": 1, "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cores"}
-    for k, v in result.items():
-        print(f"{k:32} {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+              "torch_threads": 1, "machine": machine()}
+    report(result, args.json)
 
 
 if __name__ == "__main__":

@@ -13,21 +13,20 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from bench._procs import Cluster  # noqa: E402
+from bench._common import Cluster, machine, report  # noqa: E402
 from learner.config import SACConfig  # noqa: E402
 from learner.sac import SAC  # noqa: E402
 from learner.transitions import chunk_to_transitions  # noqa: E402
@@ -129,14 +128,10 @@ def main() -> None:
         "updates_goal": 0.95,
         "updates_per_s_goal": 100,
         "torch_threads": 1,
-        "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cores",
+        "machine": machine(),
         "logs": logs,
     }
-    for k, v in result.items():
-        print(f"{k:32} {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+    report(result, args.json)
 
 
 if __name__ == "__main__":

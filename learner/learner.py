@@ -78,6 +78,7 @@ class Learner:
         self.lags: collections.deque = collections.deque(maxlen=64)
         self.last_losses: dict[str, float] = {}
         self.last_eval: float | None = None
+        self.last_eval_steps = -1
         self.next_eval = 0  # the first evaluation is of the initial policy
         self.train_returns: collections.deque = collections.deque(maxlen=20)
         self._episode_acc: dict[tuple[str, int], float] = collections.defaultdict(float)
@@ -219,12 +220,15 @@ class Learner:
         self.publish_weights()
         return True
 
-    def metrics(self, updates_per_s: float, steps_per_s: float) -> None:
+    def metrics(self, updates_per_s: float | None = None, steps_per_s: float | None = None) -> None:
+        """Publish metrics; the rates only where a measuring window gave them."""
         m = S.Metrics(role="learner", step=self.env_steps)
         values = {"env_steps": self.env_steps, "updates": self.updates, "policy_version": self.version,
-                  "updates_per_s": updates_per_s, "env_steps_per_s": steps_per_s,
                   "pending_chunks": len(self.pending), "discarded_steps": self.discarded_steps,
                   **self.last_losses}
+        if updates_per_s is not None:
+            values["updates_per_s"] = updates_per_s
+            values["env_steps_per_s"] = steps_per_s
         if self.lags:
             values["policy_lag"] = float(np.mean(self.lags))
         if self.train_returns:
@@ -237,13 +241,17 @@ class Learner:
         m.values.update(values)
         self._metrics.put(m)
 
+    def evaluate_now(self) -> None:
+        self.last_eval = evaluate(self.algo.policy, self.cfg.env, self.cfg.eval_episodes,
+                                  seed=10_000 + self.cfg.seed)
+        self.last_eval_steps = self.env_steps
+        log.info("env steps %d: eval return %.1f", self.env_steps, self.last_eval)
+        self.metrics()
+
     def maybe_evaluate(self) -> None:
         if self.cfg.eval_every_steps and self.env_steps >= self.next_eval:
             self.next_eval += self.cfg.eval_every_steps
-            self.last_eval = evaluate(self.algo.policy, self.cfg.env, self.cfg.eval_episodes,
-                                      seed=10_000 + self.cfg.seed)
-            log.info("env steps %d: eval return %.1f", self.env_steps, self.last_eval)
-            self.metrics(0.0, 0.0)
+            self.evaluate_now()
 
     def run(self, stop) -> None:
         self.publish_weights()
@@ -266,12 +274,12 @@ class Learner:
                              (self.env_steps - last_steps) / (now - last_t))
                 last_t, last_updates, last_steps = now, self.updates, self.env_steps
         if done:
-            self.last_eval = evaluate(self.algo.policy, self.cfg.env, self.cfg.eval_episodes,
-                                      seed=10_000 + self.cfg.seed)
+            if self.last_eval_steps != self.env_steps:
+                self.evaluate_now()
             log.info("finished at %d env steps: eval return %.1f", self.env_steps, self.last_eval)
         self.version += 1
         self.publish_weights()
-        self.metrics(0.0, 0.0)
+        self.metrics()
 
     def _owes_updates(self) -> bool:
         if self.cfg.algo != "sac":

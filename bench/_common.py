@@ -1,9 +1,14 @@
-"""Starting pbrl processes for benchmarks: a router on a free port, roles as subprocesses, all
-killed on exit, and a bus session to read their metrics."""
+"""What the benchmarks share: free ports, a cluster of pbrl processes (a router on a free port,
+roles as subprocesses, all killed on exit), the machine's description and the report format.
+
+Run a benchmark as ``python bench/NAME.py``; each puts the repository root first on sys.path so
+that ``bench/reward_service.py`` does not shadow the ``reward_service`` package."""
 
 from __future__ import annotations
 
+import json
 import os
+import platform
 import signal
 import socket
 import subprocess
@@ -15,6 +20,29 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def wait_for_port(port: int, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"nothing listened on 127.0.0.1:{port} within {timeout} s")
+
+
+def machine() -> str:
+    return f"{platform.node()} {platform.machine()} {os.cpu_count()} cores"
+
+
+def report(result: dict, json_path: str | None) -> None:
+    """Print the figures one per line and, given a path, write them as JSON."""
+    for k, v in result.items():
+        print(f"{k:32} {v}")
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(result, f, indent=2)
 
 
 class Cluster:
