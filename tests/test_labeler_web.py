@@ -1,4 +1,5 @@
-"""The human labeling page: real headless Chromium against a real labeler and query server."""
+"""The human labeling page: real headless Chromium against a real labeler, fed by the
+protocol-exact query server and by the real reward service."""
 
 from __future__ import annotations
 
@@ -161,3 +162,29 @@ def test_person_labels_right_in_chromium_and_the_label_reaches_the_bus(procs, ro
         got = labels.get(timeout=15)
         assert got is not None and (got.msg.labeler_id, got.msg.choice) == ("web.bob", S.Choice.LEFT)
         assert got.msg.query_id != label.query_id
+
+
+@pytest.mark.timeout(180)
+def test_person_labels_queries_of_the_real_reward_service(procs, router, run_id, chromium, tmp_path):
+    """The whole path with no stand-in: actor chunks -> reward service queries -> page -> label
+    -> the service's ack shown in the page."""
+    with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
+        labels = bus.subscribe(bus.topics.labels_all, S.Label)
+        acks = bus.subscribe(bus.topics.acks("web.carol"), S.LabelAck)
+        procs.pbrl("reward-service", "--run", run_id, "--connect", router, "--state-dir",
+                   str(tmp_path / "state"), "--set", "acquisition_size=4", name="reward-service")
+        procs.pbrl("actor", "--run", run_id, "--connect", router, "--env", "HalfCheetah-v5",
+                   "--seed-steps", "1000000", "--set", "window_chunks=1000", name="actor-0")
+        _, port = start_page(procs, router, run_id, "--port", "0")
+        carol = join(chromium, f"http://127.0.0.1:{port}/", "carol")
+        shown = carol.evaluate("window.pbrl.current")
+        assert len(set(frames_of(carol, "left"))) >= 2, "the left clip is not playing"
+        carol.keyboard.press("ArrowRight")
+        got = labels.get(timeout=20)
+        assert got is not None, "no label on the bus after pressing →"
+        assert (got.msg.query_id, got.msg.choice, got.msg.labeler_id) == (
+            shown["query_id"], S.Choice.RIGHT, "web.carol")
+        ack = acks.get(timeout=20)
+        assert ack is not None and ack.msg.accepted and ack.msg.query_id == shown["query_id"], ack
+        carol.wait_for_function("document.getElementById('status').textContent === 'Saved.'",
+                                timeout=15_000)
