@@ -110,11 +110,11 @@ class Learner:
             self.bus.reply(query, self.weights_message())
             query.drop()
 
-    def publish_credits(self, force: bool = False) -> None:
+    def publish_credits(self) -> None:
         now = time.monotonic()
         since = now - self._last_credit_t
         # on change (at most 50 Hz), and every half second for actors the learner has not heard of
-        if not (force or (self._credits_dirty and since > 0.02) or since > 0.5):
+        if not ((self._credits_dirty and since > 0.02) or since > 0.5):
             return
         window = self.cfg.window_chunks
         msg = S.FlowControl(window_chunks=window)
@@ -156,25 +156,18 @@ class Learner:
             start = t + 1
         self._episode_acc[acc_key] += float(rewards[start:].sum())
 
-    def _take(self) -> bool:
+    def _take(self) -> None:
         """Move pending chunks into training as far as the algorithm allows."""
-        moved = False
         while self.pending:
             key, env_index, td = self.pending[0]
-            if self.rewards is not None:
-                td = self.rewards.label(td)
             if self.cfg.algo == "sac":
-                sac = self.cfg.sac
-                if self.env_steps >= sac.learning_starts and \
-                        self.algo.updates < sac.utd_ratio * (self.env_steps - sac.learning_starts):
+                if self._owes_updates():
                     break  # the UTD ratio wants more updates before more data
-                self.algo.add(td)
+                self.algo.add(self._labeled(td))
+            elif int(td["policy_version"].min()) < self.version - self.cfg.ppo.max_policy_lag:
+                self.discarded_steps += td.shape[0]
             else:
-                versions = td["policy_version"]
-                if int(versions.min()) < self.version - self.cfg.ppo.max_policy_lag:
-                    self.discarded_steps += td.shape[0]
-                else:
-                    self.rollout.append(td)
+                self.rollout.append(self._labeled(td))
             self.pending.popleft()
             self._track_returns(key, env_index, td)
             acted = td["policy_version"][td["policy_version"] >= 0]
@@ -183,8 +176,9 @@ class Learner:
             self.env_steps += td.shape[0]
             self.waiting[key] -= 1
             self._credits_dirty = True
-            moved = True
-        return moved
+
+    def _labeled(self, td):
+        return self.rewards.label(td) if self.rewards is not None else td
 
     # -- training
 
@@ -201,9 +195,7 @@ class Learner:
 
     def _train(self) -> bool:
         if self.cfg.algo == "sac":
-            sac = self.cfg.sac
-            due = sac.utd_ratio * (self.env_steps - sac.learning_starts)
-            if self.env_steps < sac.learning_starts or self.algo.updates >= due:
+            if not self._owes_updates():
                 return False
             lazy = self.rewards is not None and self.cfg.relabel == "sample"
             self.last_losses = self.algo.update(
@@ -282,6 +274,7 @@ class Learner:
         self.metrics()
 
     def _owes_updates(self) -> bool:
+        """SAC: fewer updates done than the UTD ratio asks for the steps in the buffer."""
         if self.cfg.algo != "sac":
             return False
         sac = self.cfg.sac

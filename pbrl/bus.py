@@ -75,11 +75,9 @@ class Received(Generic[M]):
 class Inbox:
     """A bounded channel of raw zenoh samples (or queries) with a timeout on ``get``."""
 
-    def __init__(self, session: zenoh.Session, entity, handler_kind: str, capacity: int):
+    def __init__(self, session: zenoh.Session, entity):
         self._session = session
         self._entity = entity
-        self.kind = handler_kind
-        self.capacity = capacity
 
     def get(self, timeout: float | None = None):
         """Next item, or None after ``timeout`` seconds (None: wait until the bus closes)."""
@@ -254,16 +252,14 @@ class Bus:
         """Raw samples of ``key``. FIFO (default) pushes back on senders when full; a ring
         drops the oldest sample instead."""
         handler = (zenoh.handlers.RingChannel if ring else zenoh.handlers.FifoChannel)(capacity)
-        return Inbox(self.session, self.session.declare_subscriber(key, handler),
-                     "ring" if ring else "fifo", capacity)
+        return Inbox(self.session, self.session.declare_subscriber(key, handler))
 
     def subscribe(self, key: str, cls: type[M], capacity: int = 256, ring: bool = False) -> Subscription[M]:
         return Subscription(self.inbox(key, capacity, ring), cls)
 
     def serve(self, key: str, capacity: int = 64) -> Inbox:
         """A queryable on ``key``; ``get`` returns zenoh.Query objects to answer with :meth:`reply`."""
-        return Inbox(self.session, self.session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity)),
-                     "fifo", capacity)
+        return Inbox(self.session, self.session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity)))
 
     def reply(self, query: zenoh.Query, msg: Message) -> None:
         stamp(msg.header, self.run_id, self.process_id, self._reply_seq, self.incarnation)

@@ -23,7 +23,7 @@ from pbrl.schema import TrajectoryChunk, pack
 
 def make_chunk(steps: int, rng: np.random.Generator, obs_dim: int = 17, act_dim: int = 6,
                nq: int = 9, nv: int = 9, episode: int = 0, first_step: int = 0) -> TrajectoryChunk:
-    """A chunk of ``steps`` steps of random data, ending an episode at its last step."""
+    """A chunk of ``steps`` steps of random data from episode ``episode`` (no episode ends in it)."""
     t = np.arange(first_step, first_step + steps, dtype=np.int64)
     terminated = np.zeros(steps, bool)
     truncated = np.zeros(steps, bool)
