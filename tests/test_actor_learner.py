@@ -111,3 +111,35 @@ def test_physics_state_in_a_chunk_reproduces_the_observation(procs, router, run_
             np.testing.assert_allclose(env.unwrapped._get_obs(), obs[i], rtol=0, atol=1e-5)
             checked += 1
     assert checked >= 27
+
+
+@pytest.mark.timeout(240)
+def test_backpressure_bounds_the_learners_queue_and_holds_the_utd_ratio(procs, router, run_id):
+    """A slow learner (UTD 4) and a fast actor: the actor waits for credit, the learner never
+    holds more than its window of chunks, and updates track utd x (steps - learning_starts)."""
+    with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
+        metrics = bus.subscribe(bus.topics.key("metrics/*"), S.Metrics, capacity=1024)
+        learner(procs, router, run_id, "--algo", "sac", "--env", "Pendulum-v1",
+                "--set", "sac.learning_starts=256", "--set", "sac.utd_ratio=4",
+                "--set", "sac.hidden=[64,64]", "--set", "sac.batch_size=64",
+                "--set", "window_chunks=4", "--set", "metrics_interval_s=0.5",
+                "--set", "eval_every_steps=0")
+        actor(procs, router, run_id, "--env", "Pendulum-v1", "--seed-steps", "256",
+              "--set", "metrics_interval_s=0.5")
+        seen = {"learner": [], "actor-0": []}
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(seen["learner"]) < 40:
+            got = metrics.get(timeout=1.0)
+            if got is not None:
+                seen.setdefault(got.key.rsplit("/", 1)[1], []).append(dict(got.msg.values))
+    learner_m = [m for m in seen["learner"] if m.get("env_steps", 0) > 512]
+    actor_m = [m for m in seen["actor-0"] if "chunks" in m]
+    assert len(learner_m) >= 10 and actor_m, seen
+    assert max(m["pending_chunks"] for m in learner_m) <= 4 + 1
+    assert all(m["chunks"] <= m["granted_chunks"] for m in actor_m)
+    for m in learner_m:
+        due = 4 * (m["env_steps"] - 256)
+        assert due - 4 * 64 <= m["updates"] <= due, m  # within one chunk of the ratio
+    # after its first window the actor is throttled to the learner's pace, far below its own speed
+    rates = [m["env_steps_per_s"] for m in actor_m if "env_steps_per_s" in m][2:]
+    assert rates and float(np.mean(rates)) < 400, rates
