@@ -13,8 +13,8 @@ import logging
 from learner.config import LearnerConfig
 from learner.learner import Learner
 from pbrl.bus import Bus, BusClosed
-from pbrl.config import bus_config_from_args, from_dict
-from pbrl.process import StopSignal, role_parser, role_section
+from pbrl.config import bus_config_from_args
+from pbrl.process import StopSignal, role_config, role_parser
 
 log = logging.getLogger(__name__)
 
@@ -26,11 +26,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--seed", type=int)
     parser.add_argument("--total-env-steps", type=int, help="stop after this many env steps")
     args = parser.parse_args(argv)
-    values = role_section(args, "learner")
-    for key in ("algo", "env", "seed", "total_env_steps"):
-        if getattr(args, key) is not None:
-            values[key] = getattr(args, key)
-    cfg = from_dict(LearnerConfig, values, "learner")
+    cfg = role_config(args, "learner", LearnerConfig, algo=args.algo, env=args.env, seed=args.seed,
+                      total_env_steps=args.total_env_steps)
     stop = StopSignal()
     with Bus(bus_config_from_args(args), args.run, role="learner", process_id=args.id) as bus:
         learner = Learner(bus, cfg)

@@ -43,7 +43,8 @@ def role_section(args: argparse.Namespace, section: str) -> dict[str, Any]:
 
 
 def role_config(args: argparse.Namespace, section: str, cls: type[C], **flags: Any) -> C:
-    """A flat typed config: file section, then --set, then flags that were given (not None)."""
+    """A typed config (nested sections allowed): file section, then --set, then flags that were
+    given (not None)."""
     values = role_section(args, section)
     values.update({k: v for k, v in flags.items() if v is not None})
     return from_dict(cls, values, section)
