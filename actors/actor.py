@@ -40,6 +40,7 @@ class ActorConfig:
     max_steps: int = 0           # stop after this many env steps (0: run until stopped)
     torch_threads: int = 1
     metrics_interval_s: float = 2.0
+    stall_s: float = 10.0        # blocked this long on an unchanged grant: assume chunks were lost
 
 
 def mujoco_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -89,6 +90,9 @@ class Actor:
         self.policy = None
         self.spec = None
         self.policy_version = -1
+        self.learner_incarnation = None
+        self.blocked_since: float | None = None
+        self.learner_received: int | None = None   # newest chunk seq the learner says it has
         self.steps = 0
         self.episode_returns: list[float] = []
         self._chunks = bus.publisher(bus.topics.traj(bus.process_id))
@@ -104,10 +108,13 @@ class Actor:
             self._take_weights(reply.msg)
 
     def _take_weights(self, msg: S.PolicyWeights) -> None:
-        if self.policy is not None and msg.version <= self.policy_version:
+        # a restarted learner counts versions from 0 again: its weights replace the old learner's
+        same_learner = msg.header.incarnation == self.learner_incarnation
+        if self.policy is not None and same_learner and msg.version <= self.policy_version:
             return
         self.policy, self.spec = from_message(msg, self.policy)
         self.policy_version = int(msg.version)
+        self.learner_incarnation = msg.header.incarnation
         log.debug("policy version %d", self.policy_version)
 
     def poll(self) -> None:
@@ -122,9 +129,26 @@ class Actor:
         for credit in msg.credits:
             if credit.source_id == self.bus.process_id and credit.incarnation == self.bus.incarnation:
                 self.granted_seq = int(credit.granted_seq)
+                self.learner_received = int(credit.received_seq)
                 return
         # the learner has none of our chunks (they were lost, or it restarted): a fresh window
         self.granted_seq = max(self.granted_seq, self._chunks.seq + self.window)
+
+    def _check_stall(self) -> None:
+        """Chunks lost on the way (a link that went down) are never granted back: when the learner
+        has not received our newest chunks for ``stall_s``, they are lost: open a new window. (A
+        learner that has them all and is just slow is waited for.)"""
+        now = time.monotonic()
+        if self.learner_received is not None and self.learner_received >= self._chunks.seq - 1:
+            self.blocked_since = None
+            return
+        if self.blocked_since is None:
+            self.blocked_since = now
+        elif now - self.blocked_since > self.cfg.stall_s:
+            log.warning("no new grant for %.0f s at chunk %d: chunks were lost on the way; "
+                        "opening a new window", now - self.blocked_since, self._chunks.seq)
+            self.granted_seq = self._chunks.seq + self.window
+            self.blocked_since = None
 
     @property
     def needs_policy(self) -> bool:
@@ -242,7 +266,9 @@ class Actor:
                 got = self._credits.get(timeout=0.05)
                 if got is not None:
                     self._take_credit(got.msg)
+                self._check_stall()
                 continue
+            self.blocked_since = None
             self.step()
             now = time.monotonic()
             if now - last_t >= self.cfg.metrics_interval_s:

@@ -68,6 +68,9 @@ class LearnerConfig:
     window_chunks: int = 8           # chunks of one actor waiting in the learner at most
     metrics_interval_s: float = 2.0
     torch_threads: int = 1
+    save_weights: str = ""           # at the end, write the final PolicyWeights (protobuf) to this file
+    resume_from: str = ""            # a run's MCAP log: start from its last weights and transitions
+    resume_warmup_updates: int = 1000  # SAC: updates owed at once after resuming (fresh critics)
     sac: SACConfig = field(default_factory=SACConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 

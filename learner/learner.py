@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -28,25 +30,33 @@ from pbrl.policy_nets import act, spec_for_env, to_message
 log = logging.getLogger(__name__)
 
 
-def evaluate(policy, env_id: str, episodes: int, seed: int) -> float:
-    """Mean return of the deterministic policy over ``episodes`` on the environment's reward."""
+def evaluate(policy, env_id: str, episodes: int, seed: int, reward_model=None) -> tuple[float, float | None]:
+    """Mean return of the deterministic policy over ``episodes`` on the environment's reward, and
+    (given a reward model) the mean return that model predicts for the same episodes."""
     env = gym.make(env_id)
-    returns = []
+    returns, predicted = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         done, total = False, 0.0
+        seen_obs, seen_act = [], []
         while not done:
             with set_exploration_type(ExplorationType.DETERMINISTIC):
                 action, _ = act(policy, np.asarray(obs, np.float32).reshape(1, -1))
             a = action[0]
+            seen_obs.append(np.asarray(obs, np.float32))
+            seen_act.append(np.asarray(a, np.float32))
             if isinstance(env.action_space, gym.spaces.Box):
                 a = np.clip(a, env.action_space.low, env.action_space.high)
             obs, reward, terminated, truncated, _ = env.step(a)
             total += float(reward)
             done = terminated or truncated
         returns.append(total)
+        if reward_model is not None:
+            act_in = None if reward_model.state_only else np.stack(seen_act)
+            with torch.no_grad():
+                predicted.append(float(reward_model.predict(np.stack(seen_obs), act_in)[1].sum()))
     env.close()
-    return float(np.mean(returns))
+    return float(np.mean(returns)), (float(np.mean(predicted)) if predicted else None)
 
 
 class Learner:
@@ -78,10 +88,12 @@ class Learner:
         self.lags: collections.deque = collections.deque(maxlen=64)
         self.last_losses: dict[str, float] = {}
         self.last_eval: float | None = None
+        self.last_eval_predicted: float | None = None
         self.last_eval_steps = -1
         self.next_eval = 0  # the first evaluation is of the initial policy
         self.train_returns: collections.deque = collections.deque(maxlen=20)
-        self._episode_acc: dict[tuple[str, int], float] = collections.defaultdict(float)
+        self.train_predicted: collections.deque = collections.deque(maxlen=20)  # r̂ as trained on
+        self._episode_acc: dict[tuple[str, int], np.ndarray] = collections.defaultdict(lambda: np.zeros(2))
         self._updates_at_publish = 0
         self._chunks = bus.subscribe(bus.topics.traj_all, S.TrajectoryChunk, capacity=64)
         self._latest = bus.serve(bus.topics.policy_latest)
@@ -120,7 +132,7 @@ class Learner:
         msg = S.FlowControl(window_chunks=window)
         for key, seq in self.last_seq.items():
             granted = seq + 1 + max(0, window - self.waiting[key])
-            msg.credits.add(source_id=key[0], incarnation=key[1], granted_seq=granted)
+            msg.credits.add(source_id=key[0], incarnation=key[1], granted_seq=granted, received_seq=seq)
         self._credits.put(msg)
         self._credits_dirty = False
         self._last_credit_t = now
@@ -146,15 +158,19 @@ class Learner:
     # -- taking chunks
 
     def _track_returns(self, key, env_index: int, td) -> None:
+        """Episode returns of the actors' episodes: on the env reward and on the reward trained on."""
         acc_key = (key[0], env_index)
-        rewards = td["env_reward"].numpy()
+        rewards = np.stack([td["env_reward"].numpy().reshape(-1),
+                            td["next", "reward"].numpy().reshape(-1)], axis=1)
         done = td["next", "done"].squeeze(-1).numpy()
         start = 0
         for t in np.flatnonzero(done):
-            self._episode_acc[acc_key] += float(rewards[start:t + 1].sum())
-            self.train_returns.append(self._episode_acc.pop(acc_key))
+            self._episode_acc[acc_key] += rewards[start:t + 1].sum(0)
+            true, trained = self._episode_acc.pop(acc_key)
+            self.train_returns.append(float(true))
+            self.train_predicted.append(float(trained))
             start = t + 1
-        self._episode_acc[acc_key] += float(rewards[start:].sum())
+        self._episode_acc[acc_key] += rewards[start:].sum(0)
 
     def _take(self) -> None:
         """Move pending chunks into training as far as the algorithm allows."""
@@ -227,17 +243,25 @@ class Learner:
             values["train_return"] = float(np.mean(self.train_returns))
         if self.last_eval is not None:
             values["eval_return"] = self.last_eval
+            values["eval_env_steps"] = self.last_eval_steps
         if self.rewards is not None:
+            if self.train_predicted:
+                values["train_predicted_return"] = float(np.mean(self.train_predicted))
+            if self.last_eval_predicted is not None:
+                values["eval_predicted_return"] = self.last_eval_predicted
             values["reward_model_version"] = self.rewards.version
             values["relabeled_transitions"] = self.relabeled
         m.values.update(values)
         self._metrics.put(m)
 
     def evaluate_now(self) -> None:
-        self.last_eval = evaluate(self.algo.policy, self.cfg.env, self.cfg.eval_episodes,
-                                  seed=10_000 + self.cfg.seed)
+        model = self.rewards.model if self.rewards is not None else None
+        self.last_eval, self.last_eval_predicted = evaluate(
+            self.algo.policy, self.cfg.env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed,
+            reward_model=model)
         self.last_eval_steps = self.env_steps
-        log.info("env steps %d: eval return %.1f", self.env_steps, self.last_eval)
+        log.info("env steps %d: eval return %.1f%s", self.env_steps, self.last_eval,
+                 f" (r̂ v{model.version}: {self.last_eval_predicted:.1f})" if model is not None else "")
         self.metrics()
 
     def maybe_evaluate(self) -> None:
@@ -245,7 +269,39 @@ class Learner:
             self.next_eval += self.cfg.eval_every_steps
             self.evaluate_now()
 
+    def resume(self, path: str) -> None:
+        """Continue a run from its log: the last published policy weights, and (SAC) every logged
+        transition in the replay buffer, labeled by the current reward model. The critics start
+        fresh: the UTD accounting is set so that ``resume_warmup_updates`` are owed at once."""
+        from pbrl.logfile import LogReader
+        from pbrl.policy_nets import from_message
+
+        last = None
+        steps = 0
+        with LogReader(path) as log:
+            for m in log.messages(["policy/weights", "traj/*"]):
+                if m.topic.endswith("/policy/weights"):
+                    last = m.msg
+                    continue
+                td = chunk_to_transitions(m.msg, m.topic)
+                steps += td.shape[0]
+                if self.cfg.algo == "sac":
+                    self.algo.add(self._labeled(td))
+        if last is not None:
+            from_message(last, self.algo.policy)
+            self.version = int(last.version)
+        self.env_steps = steps
+        self.next_eval = steps
+        if self.cfg.algo == "sac":
+            sac = self.cfg.sac
+            owed = sac.utd_ratio * max(0, steps - sac.learning_starts)
+            self.algo.updates = int(max(0, owed - self.cfg.resume_warmup_updates))
+        log.info("resumed from %s: policy version %d, %d logged env steps%s", path, self.version, steps,
+                 f", {len(self.algo)} transitions in the buffer" if self.cfg.algo == "sac" else "")
+
     def run(self, stop) -> None:
+        if self.cfg.resume_from:
+            self.resume(self.cfg.resume_from)
         self.publish_weights()
         last_t, last_updates, last_steps = time.monotonic(), 0, 0
         done = False
@@ -272,6 +328,18 @@ class Learner:
         self.version += 1
         self.publish_weights()
         self.metrics()
+        if self.cfg.save_weights:
+            self.save_weights(self.cfg.save_weights)
+
+    def save_weights(self, path: str) -> None:
+        """The current policy as an encoded PolicyWeights message (``pbrl.policy_nets.from_message``
+        rebuilds it), written atomically."""
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(target.name + ".tmp")
+        tmp.write_bytes(S.encode(self.weights_message()))
+        os.replace(tmp, target)
+        log.info("final weights (version %d) in %s", self.version, target)
 
     def _owes_updates(self) -> bool:
         """SAC: fewer updates done than the UTD ratio asks for the steps in the buffer."""

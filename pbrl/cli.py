@@ -37,8 +37,14 @@ def _record(args: argparse.Namespace) -> int:
 
     cfg = bus_config_from_args(args)
     run_config = load_yaml(args.run_config) if args.run_config else None
+    links = None
+    if args.resumed_from:
+        from pbrl.logfile import LogReader
+
+        with LogReader(args.resumed_from) as old:
+            links = {"file": args.resumed_from, "run_id": old.run_id}
     run_recorder(cfg, args.run, args.out, process_id=args.id, run_config=run_config,
-                 flush_interval_s=args.flush_interval)
+                 flush_interval_s=args.flush_interval, resumed_from=links)
     return 0
 
 
@@ -62,12 +68,101 @@ def _log_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay(args: argparse.Namespace) -> int:
+    import time as _time
+
+    from pbrl.replay import replay
+
+    cfg = bus_config_from_args(args)
+    run_id = args.run or f"replay-{_time.strftime('%Y%m%d-%H%M%S')}"
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"replaying {args.file} as run {run_id} at "
+          f"{'full speed' if args.speed <= 0 else f'{args.speed:g}x'}", flush=True)
+    counts = replay(args.file, cfg, run_id, args.speed, args.topic, args.wait_for, stop=stop)
+    print(f"replayed {sum(counts.values())} messages on {len(counts)} topics as run {run_id}"
+          + (" (stopped early)" if stop.is_set() else ""), flush=True)
+    return 0
+
+
+def _offline_reward(args: argparse.Namespace) -> int:
+    from labeler.teachers import LabelerConfig
+    from pbrl.config import from_dict, parse_overrides
+    from pbrl.logfile import LogReader
+    from pbrl.schema import encode
+    from reward_service.offline import refit, service_config
+
+    with LogReader(args.file) as log:
+        log_config = log.summary().config or {}
+    cfg = service_config(log_config, parse_overrides(args.set))
+    teacher = None
+    if args.teacher:
+        values = {"teacher": args.teacher, "seed": args.seed}
+        if args.eps is not None:
+            values["epsilon"] = args.eps
+        teacher = from_dict(LabelerConfig, values, "labeler")
+    result = refit(args.file, cfg, teacher)
+    print("\n".join(result.lines()))
+    if args.out:
+        with open(args.out, "wb") as f:
+            f.write(encode(result.model.to_snapshot()))
+        print(f"refit model written to {args.out}")
+    return 0
+
+
+def _offline_policy(args: argparse.Namespace) -> int:
+    from learner.offline import OfflinePolicyConfig, train
+    from pbrl.config import from_dict, parse_overrides
+    from pbrl.logfile import LogReader
+    from pbrl.policy_nets import to_message
+    from pbrl.schema import encode
+
+    values = parse_overrides(args.set)
+    values.update({k: v for k, v in (("algo", args.algo), ("updates", args.updates)) if v is not None})
+    cfg = from_dict(OfflinePolicyConfig, values, "offline policy")
+    model = None
+    if args.reward == "model":
+        from reward_service.offline import refit, service_config
+
+        with LogReader(args.file) as log:
+            log_config = log.summary().config or {}
+        fitted = refit(args.file, service_config(log_config, {}))
+        print("\n".join(fitted.lines()))
+        model = fitted.model
+    result = train(args.file, cfg, model)
+    print(f"{cfg.algo} on {result['transitions']:,} logged transitions of {result['env']} "
+          f"({'refit reward model' if model else 'env reward'}), {cfg.updates:,} updates in "
+          f"{result['train_seconds']} s: eval return {result['eval_return']:.1f} "
+          f"(random policy {result['random_return']:.1f})")
+    if args.out:
+        with open(args.out, "wb") as f:
+            f.write(encode(to_message(result["policy"], result["spec"], 1)))
+        print(f"policy written to {args.out}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from pbrl.report import report
+
+    out = args.out or str(Path(args.file).with_suffix("")) + "-report"
+    files, text = report(args.file, out)
+    print(text)
+    print("plots: " + ", ".join(str(f) for f in files))
+    return 0
+
+
 # command -> (module with main(argv) -> int, one-line help)
 ROLE_COMMANDS = {
     "actor": ("actors.main", "step environments and publish trajectory chunks"),
     "learner": ("learner.main", "train SAC or PPO on the actors' chunks, publish weights"),
     "reward-service": ("reward_service.main", "ensemble reward model: predictions and queries"),
     "labeler": ("labeler.main", "answer preference queries: scripted teachers or a person"),
+    "local": ("deploy.local", "a whole preference-learning run on this host, one process per role"),
+    "launch": ("deploy.launch", "start the roles of a cluster file on their hosts and supervise them"),
+    "resume": ("deploy.resume", "continue a stopped or crashed pbrl local run from its log"),
 }
 
 
@@ -89,9 +184,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="MCAP file to write")
     p.add_argument("--id", default="recorder", help="this process's id (default recorder)")
     p.add_argument("--run-config", help="YAML file of the run's config, stored as MCAP metadata")
+    p.add_argument("--resumed-from", help="the log of the run this one continues (linked in metadata)")
     p.add_argument("--flush-interval", type=float, default=0.5,
                    help="close an open chunk after this many seconds (default 0.5)")
     p.set_defaults(func=_record)
+
+    p = sub.add_parser("replay", help="play a recorded run back onto the bus under a new run id")
+    add_bus_arguments(p)
+    p.add_argument("file", help="MCAP log of a run")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
+    p.add_argument("--run", help="the new run id (default replay-<date>-<time>)")
+    p.add_argument("--topic", action="append", metavar="PATTERN",
+                   help="replay only these relative keys, e.g. 'traj/*'; repeatable (default all)")
+    p.add_argument("--wait-for", action="append", metavar="ROLE", default=[],
+                   help="wait until a process of this role has joined the new run (e.g. recorder)")
+    p.set_defaults(func=_replay)
+
+    p = sub.add_parser("offline", help="refit the reward model or train a policy from a run's log")
+    off = p.add_subparsers(dest="offline_command", required=True, metavar="WHAT")
+    q = off.add_parser("reward", help="refit the reward ensemble from the logged labels")
+    q.add_argument("file")
+    q.add_argument("--teacher", help="relabel every logged query with this scripted teacher first")
+    q.add_argument("--eps", type=float, help="the mistake teacher's error rate (labeler epsilon)")
+    q.add_argument("--seed", type=int, default=0, help="the teacher's seed")
+    q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a reward_service key of the run's config, e.g. epochs=100")
+    q.add_argument("--out", help="write the refit model (RewardModelSnapshot) to this file")
+    q.set_defaults(func=_offline_reward)
+    q = off.add_parser("policy", help="train a policy offline (IQL or CQL) on the logged transitions")
+    q.add_argument("file")
+    q.add_argument("--algo", choices=("iql", "cql"))
+    q.add_argument("--updates", type=int, help="gradient updates (default 20000)")
+    q.add_argument("--reward", choices=("model", "env"), default="model",
+                   help="model: relabel with the reward model refit from the log (default); env: the env reward")
+    q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a key: hidden, batch_size, lr, expectile, temperature, cql_alpha, ...")
+    q.add_argument("--out", help="write the policy (PolicyWeights) to this file")
+    q.set_defaults(func=_offline_policy)
+
+    p = sub.add_parser("report", help="PNG plots and a text summary of a run from its log")
+    p.add_argument("file")
+    p.add_argument("--out", help="directory for the plots (default FILE without .mcap + -report)")
+    p.set_defaults(func=_report)
 
     p = sub.add_parser("log", help="inspect or repair MCAP logs")
     log_sub = p.add_subparsers(dest="log_command", required=True, metavar="ACTION")

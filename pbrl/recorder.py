@@ -289,10 +289,13 @@ class Recorder:
 
 
 def run_recorder(cfg: BusConfig, run_id: str, out: str, process_id: str = "recorder",
-                 run_config: dict | None = None, flush_interval_s: float = 0.5) -> dict:
+                 run_config: dict | None = None, flush_interval_s: float = 0.5,
+                 resumed_from: dict | None = None) -> dict:
     with Bus(cfg, run_id, role="recorder", process_id=process_id, announce=False,
              loopback=False) as bus:
         recorder = Recorder(bus, out, run_config=run_config, flush_interval_s=flush_interval_s)
+        if resumed_from:
+            recorder.writer.metadata("pbrl.resumed_from", {k: str(v) for k, v in resumed_from.items()})
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: recorder.stop())
         print(f"recording run {run_id} to {out}", flush=True)

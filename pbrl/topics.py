@@ -38,6 +38,7 @@ TOPIC_SCHEMAS: dict[str, type[Message]] = {
     "reward/latest": RewardModelSnapshot,
     "reward/predict": RewardPredictReply,
     "queries/next": PreferenceQuery,
+    "queries/issued": PreferenceQuery,
     "labels/*": Label,
     "acks/*": LabelAck,
     "metrics/*": Metrics,
@@ -143,6 +144,11 @@ class Topics:
     @property
     def queries_next(self) -> str:
         return self.key("queries/next")
+
+    @property
+    def queries_issued(self) -> str:
+        """Every query the reward service issues, once, when it issues it (for the log)."""
+        return self.key("queries/issued")
 
     def labels(self, labeler_id: str) -> str:
         return self.key(f"labels/{labeler_id}")

@@ -100,6 +100,7 @@ class RewardService:
         if saved is not None:
             self.model = RewardEnsemble.from_snapshot(decode(saved, RewardModelSnapshot, str(store.dir)))
             self.fitted_upto = self.model.num_labels
+        self.env_steps_base = store.load_env_steps()   # seen before this start (restart, resume)
         self.last_fit: FitResult | None = None
         self.env_agreement = float("nan")
         self._training: threading.Thread | None = None
@@ -114,6 +115,7 @@ class RewardService:
         self._latest = bus.serve(t.reward_latest)
         self._next = bus.serve(t.queries_next)
         self._model_pub = bus.publisher(t.reward_model)
+        self._issued_pub = bus.publisher(t.queries_issued)
         self._metrics_pub = bus.publisher(t.metrics(bus.process_id))
         self._ack_pubs: dict = {}
         self._metrics_due = 0.0
@@ -358,7 +360,7 @@ class RewardService:
             pending or self._training is not None or len(self.labels) > self.fitted_upto
         ):
             return
-        room = self.budget.room(pending, self.book.answered, self.pool.stats["env_steps"])
+        room = self.budget.room(pending, self.book.answered, self.env_steps)
         n = int(min(cfg.acquisition_size, room, cfg.queue_target - pending))
         if n > 0:
             self.acquire(n)
@@ -390,6 +392,8 @@ class RewardService:
             q.right.CopyFrom(self.pool.segment(int(right[i])))
             queries.append(q)
         self.book.add(queries)
+        for q in queries:
+            self._issued_pub.put(q)
         self.counts["acquisitions"] += 1
         return queries
 
@@ -411,8 +415,13 @@ class RewardService:
 
     # ------------------------------------------------------------------ metrics
 
+    @property
+    def env_steps(self) -> int:
+        return self.env_steps_base + self.pool.stats["env_steps"]
+
     def publish_metrics(self) -> None:
         self._metrics_due = time.monotonic() + self.cfg.metrics_interval_s
+        self.store.save_env_steps(self.env_steps)
         book, fit_ = self.book, self.last_fit
         values = {
             "labels": book.answered,
@@ -434,6 +443,7 @@ class RewardService:
             "train_seconds": fit_.seconds if fit_ else 0.0,
             "pool_segments": len(self.pool),
             **self.pool.stats,
+            "env_steps": self.env_steps,
             **self.counts,
         }
         self._metrics_pub.put(Metrics(role=ROLE, step=book.answered, values=values))

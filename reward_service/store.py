@@ -5,7 +5,8 @@ query issued (PreferenceQuery with both segments), every accepted label (Label) 
 (JSON). Query and label records are fsync'd before they take effect, so whatever the service
 acknowledged survives a kill -9; a torn record at the end (a write cut short) is cut off when the
 journal is opened again. ``<state_dir>/model.pb`` is the newest RewardModelSnapshot, replaced
-atomically, so the model version keeps counting up across restarts.
+atomically, so the model version keeps counting up across restarts; ``<state_dir>/env_steps``
+the env steps seen so far, so the label budget's rounds keep their clock.
 
 A lock file keeps a second service from using the same directory.
 """
@@ -48,18 +49,16 @@ class StateStore:
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         _fsync_dir(self.dir)
 
+    @staticmethod
+    def read_records(path: Path) -> list[tuple[int, bytes]]:
+        """The complete records of a journal (read-only: a torn end is left as it is)."""
+        return _parse(path.read_bytes())[0] if path.exists() else []
+
     def _read_and_repair(self) -> list[tuple[int, bytes]]:
         if not self.path.exists():
             return []
         data = self.path.read_bytes()
-        out, pos = [], 0
-        while pos + _HEAD.size <= len(data):
-            length, kind, crc = _HEAD.unpack_from(data, pos)
-            payload = data[pos + _HEAD.size:pos + _HEAD.size + length]
-            if len(payload) < length or zlib.crc32(payload) != crc:
-                break
-            out.append((kind, payload))
-            pos += _HEAD.size + length
+        out, pos = _parse(data)
         if pos < len(data):
             self.torn_bytes = len(data) - pos
             log.warning("%s: cutting off %d bytes of a torn record at the end", self.path, self.torn_bytes)
@@ -90,9 +89,35 @@ class StateStore:
         path = self.dir / "model.pb"
         return path.read_bytes() if path.exists() else None
 
+    def save_env_steps(self, steps: int) -> None:
+        """Env steps the service has seen in all its lives (the label budget's clock)."""
+        tmp = self.dir / "env_steps.tmp"
+        tmp.write_text(str(int(steps)))
+        os.replace(tmp, self.dir / "env_steps")
+
+    def load_env_steps(self) -> int:
+        path = self.dir / "env_steps"
+        try:
+            return int(path.read_text())
+        except (OSError, ValueError):
+            return 0
+
     def close(self) -> None:
         os.close(self._fd)
         self._lock.close()
+
+
+def _parse(data: bytes) -> tuple[list[tuple[int, bytes]], int]:
+    """The complete records at the start of ``data`` and where they end."""
+    out, pos = [], 0
+    while pos + _HEAD.size <= len(data):
+        length, kind, crc = _HEAD.unpack_from(data, pos)
+        payload = data[pos + _HEAD.size:pos + _HEAD.size + length]
+        if len(payload) < length or zlib.crc32(payload) != crc:
+            break
+        out.append((kind, payload))
+        pos += _HEAD.size + length
+    return out, pos
 
 
 def _fsync_dir(path: Path) -> None:

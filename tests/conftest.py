@@ -40,10 +40,14 @@ class Processes:
         self.started: list[subprocess.Popen] = []
 
     def start(self, *args: str, name: str | None = None, env: dict | None = None) -> subprocess.Popen:
+        """``python ARGS...`` (this interpreter)."""
+        return self.command([sys.executable, *args], name=name, env=env)
+
+    def command(self, argv: list[str], name: str | None = None, env: dict | None = None) -> subprocess.Popen:
         name = name or f"proc{len(self.started)}"
         out = open(self.log_dir / f"{name}.out", "wb")
         proc = subprocess.Popen(
-            [sys.executable, *args], stdout=out, stderr=subprocess.STDOUT, cwd=REPO,
+            argv, stdout=out, stderr=subprocess.STDOUT, cwd=REPO,
             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
         )
         proc.log_path = self.log_dir / f"{name}.out"  # type: ignore[attr-defined]

@@ -131,14 +131,16 @@ class FlowControl(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., window_chunks: _Optional[int] = ..., credits: _Optional[_Iterable[_Union[Credit, _Mapping]]] = ..., end: _Optional[int] = ...) -> None: ...
 
 class Credit(_message.Message):
-    __slots__ = ("source_id", "incarnation", "granted_seq")
+    __slots__ = ("source_id", "incarnation", "granted_seq", "received_seq")
     SOURCE_ID_FIELD_NUMBER: _ClassVar[int]
     INCARNATION_FIELD_NUMBER: _ClassVar[int]
     GRANTED_SEQ_FIELD_NUMBER: _ClassVar[int]
+    RECEIVED_SEQ_FIELD_NUMBER: _ClassVar[int]
     source_id: str
     incarnation: int
     granted_seq: int
-    def __init__(self, source_id: _Optional[str] = ..., incarnation: _Optional[int] = ..., granted_seq: _Optional[int] = ...) -> None: ...
+    received_seq: int
+    def __init__(self, source_id: _Optional[str] = ..., incarnation: _Optional[int] = ..., granted_seq: _Optional[int] = ..., received_seq: _Optional[int] = ...) -> None: ...
 
 class RewardModelSnapshot(_message.Message):
     __slots__ = ("header", "version", "spec_json", "tensors", "norm_mean", "norm_std", "num_labels", "heldout_accuracy", "end")

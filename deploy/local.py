@@ -1,0 +1,292 @@
+"""pbrl local: a whole preference-learning run on this host, each role its own process.
+
+    pbrl local                                       # HalfCheetah-v5, SAC + PEBBLE relabeling,
+                                                     # an oracle teacher, 200 labels, 20k env steps
+    pbrl local --env Pendulum-v1 --steps 6000 --budget 60
+    pbrl local --teacher oracle --teacher mistake --actors 2 --seed 3
+    pbrl local --reward env                          # the same run on the true reward (baseline)
+    pbrl local --config run.yaml --set learner.sac.lr=1e-3 --set reward_service.acquisition=bald
+
+Starts a router on a free loopback port, the recorder, the reward service, the learner, the
+labelers and the actors; shows their status until the learner has taken its steps, then stops
+everything in order (the recorder last, so the log is finished and indexed). A role that dies is
+restarted (``local.max_restarts`` times, with backoff); Ctrl-C stops the run cleanly.
+
+The config file holds a ``local:`` section (LocalConfig keys) and the roles' sections (``actor:``,
+``learner:``, ``reward_service:``, ``labeler:``); --set SECTION.KEY=VALUE overrides one key and
+flags override both. The run folder runs/<run>/ gets the resolved config (config.yaml, also in
+the log's metadata), log.mcap, tensorboard/, policy_final.pb, the reward service's state and each
+process's output in logs/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import socket
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import yaml
+
+from actors.actor import ActorConfig
+from deploy.status import RunMonitor, supervise
+from deploy.supervisor import Child, Supervisor
+from labeler.teachers import TEACHERS, LabelerConfig
+from learner.config import LearnerConfig
+from pbrl.bus import Bus
+from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
+from reward_service.config import RewardServiceConfig
+
+ROLE_SECTIONS = {"actor": ActorConfig, "learner": LearnerConfig,
+                 "reward_service": RewardServiceConfig, "labeler": LabelerConfig}
+
+
+@dataclass
+class LocalConfig:
+    run: str = ""                   # run id; "" = local-<date>-<time>
+    runs_dir: str = "runs"
+    env: str = "HalfCheetah-v5"
+    algo: str = "sac"
+    reward: str = "model"           # model: learn the reward from preferences; env: true reward
+    steps: int = 20_000             # env steps the learner trains on
+    budget: int = 200               # labels in all
+    rounds: int = 10                # the budget comes in this many rounds, one every steps/rounds env steps
+    teachers: list = field(default_factory=lambda: ["oracle"])
+    actors: int = 1
+    envs_per_actor: int = 1
+    seed: int = 0
+    port: int = 0                   # the router's loopback port; 0 = a free one
+    max_restarts: int = 3
+    restart_backoff_s: float = 1.0
+    liveliness_timeout_s: float = 30.0
+    start_timeout_s: float = 60.0
+
+    def __post_init__(self):
+        if self.algo not in ("sac", "ppo"):
+            raise ConfigError(f"local.algo {self.algo!r} must be sac or ppo")
+        if self.reward not in ("env", "model"):
+            raise ConfigError(f"local.reward {self.reward!r} must be env or model")
+        for name in ("steps", "actors", "envs_per_actor", "rounds"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"local.{name} must be at least 1, not {getattr(self, name)}")
+        if self.budget < 0:
+            raise ConfigError(f"local.budget must be >= 0, not {self.budget}")
+        if isinstance(self.teachers, str):
+            self.teachers = [self.teachers]
+        unknown = [t for t in self.teachers if t not in TEACHERS]
+        if unknown:
+            raise ConfigError(f"local.teachers: {', '.join(unknown)} not one of {', '.join(TEACHERS)}")
+        if self.reward == "model" and not self.teachers:
+            raise ConfigError("local.teachers is empty: a run on the learned reward needs a teacher "
+                              "(--teacher oracle), or use --reward env")
+
+
+def profile(cfg: LocalConfig, run_dir: Path) -> dict:
+    """The role sections a local run starts from, before the config file and --set."""
+    learning_starts = min(5000, max(1000, cfg.steps // 10))
+    per_round = math.ceil(cfg.budget / cfg.rounds) if cfg.budget else 0
+    return {
+        "learner": {"algo": cfg.algo, "env": cfg.env, "seed": cfg.seed, "reward": cfg.reward,
+                    "total_env_steps": cfg.steps, "eval_every_steps": max(1000, cfg.steps // 5),
+                    "eval_episodes": 3, "save_weights": str(run_dir / "policy_final.pb"),
+                    "sac": {"learning_starts": learning_starts}},
+        "reward_service": {"seed": cfg.seed, "budget_total": cfg.budget, "budget_per_round": per_round,
+                           "round_every_steps": max(1, cfg.steps // cfg.rounds)},
+        "actor": {"env": cfg.env, "num_envs": cfg.envs_per_actor,
+                  "seed_steps": learning_starts // cfg.actors if cfg.algo == "sac" else 0},
+        "labeler": {"seed": cfg.seed},
+    }
+
+
+def resolve(file_values: dict, overrides: dict, flags: dict) -> tuple[LocalConfig, dict]:
+    """LocalConfig and the full, validated role sections: profile, then file, then --set, then flags."""
+    local_values = merge(file_values.get("local") or {}, overrides.get("local") or {})
+    local_values.update({k: v for k, v in flags.items() if v is not None})
+    local = from_dict(LocalConfig, local_values, "local")
+    if not local.run:
+        local.run = time.strftime("local-%Y%m%d-%H%M%S")
+    run_dir = Path(local.runs_dir) / local.run
+    base = profile(local, run_dir)
+    unknown = set(file_values) - set(ROLE_SECTIONS) - {"local"} - {"mode", "connect", "listen"}
+    unknown |= set(overrides) - set(ROLE_SECTIONS) - {"local"}
+    if unknown:
+        raise ConfigError(f"unknown config section(s) {', '.join(sorted(unknown))}: the sections are "
+                          f"local, {', '.join(ROLE_SECTIONS)}")
+    sections = {}
+    for name, cls in ROLE_SECTIONS.items():
+        values = merge(merge(base.get(name, {}), file_values.get(name) or {}), overrides.get(name) or {})
+        sections[name] = asdict(from_dict(cls, values, name))
+    learner = sections["learner"]
+    if learner["reward"] == "model" and not local.budget:
+        raise ConfigError("a run on the learned reward needs labels: set --budget above 0, or --reward env")
+    if learner["env"] != sections["actor"]["env"]:
+        raise ConfigError(f"learner.env {learner['env']!r} and actor.env {sections['actor']['env']!r} differ")
+    return local, sections
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(port: int, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
+
+
+def children(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str) -> list[Child]:
+    config = str(run_dir / "config.yaml")
+    common = ["--run", local.run, "--config", config]
+    out = [
+        Child("router", "router", ["router", "--listen", endpoint], announces=False, stop_order=3),
+        Child("recorder", "recorder", ["record", *common[:2], "--connect", endpoint, "--out",
+                                       str(run_dir / "log.mcap"), "--run-config", config], stop_order=2),
+    ]
+    if sections["learner"]["reward"] == "model":
+        out.append(Child("reward-service", "reward-service",
+                         ["reward-service", *common, "--state-dir", str(run_dir / "state" / "reward-service")]))
+    out.append(Child("learner", "learner", ["learner", *common], final=True))
+    if sections["learner"]["reward"] == "model":
+        seen: dict[str, int] = {}
+        for teacher in local.teachers:
+            seen[teacher] = seen.get(teacher, 0) + 1
+            name = f"labeler-{teacher}" + (f"-{seen[teacher]}" if seen[teacher] > 1 else "")
+            out.append(Child(name, "labeler", ["labeler", *common, "--id", name, "--teacher", teacher],
+                             stop_order=0))
+    for i in range(local.actors):
+        seed = sections["actor"]["seed"] * 1000 + local.seed * 100 + i
+        out.append(Child(f"actor-{i}", "actor", ["actor", *common, "--id", f"actor-{i}", "--seed", str(seed)],
+                         stop_order=0))
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pbrl local", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="YAML file: a local: section and role sections")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one key, e.g. learner.sac.lr=1e-3 or local.budget=300; repeatable")
+    p.add_argument("--run", help="run id (default local-<date>-<time>)")
+    p.add_argument("--runs-dir", help="where run folders go (default runs)")
+    p.add_argument("--env", help="gymnasium environment id (default HalfCheetah-v5)")
+    p.add_argument("--algo", choices=("sac", "ppo"))
+    p.add_argument("--reward", choices=("model", "env"), help="learned reward (default) or the env's")
+    p.add_argument("--steps", type=int, help="env steps to train on (default 20000)")
+    p.add_argument("--budget", type=int, help="labels in all (default 200)")
+    p.add_argument("--teacher", action="append", choices=TEACHERS,
+                   help="a labeler with this teacher, repeatable (default one oracle)")
+    p.add_argument("--actors", type=int, help="actor processes (default 1)")
+    p.add_argument("--seed", type=int)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    file_values = load_yaml(args.config) if args.config else {}
+    overrides = parse_overrides(args.set)
+    local, sections = resolve(file_values, overrides, {
+        "run": args.run, "runs_dir": args.runs_dir, "env": args.env, "algo": args.algo,
+        "reward": args.reward, "steps": args.steps, "budget": args.budget, "teachers": args.teacher,
+        "actors": args.actors, "seed": args.seed})
+    return run_local(local, sections)
+
+
+def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | None = None,
+              prepare=None) -> int:
+    """Start, supervise and stop a resolved local run; ``prepare(run_dir)`` runs before any
+    process starts (``pbrl resume`` seeds the reward service's state there)."""
+    run_dir = Path(local.runs_dir) / local.run
+    if (run_dir / "log.mcap").exists():
+        raise ConfigError(f"run folder {run_dir} already holds a log: choose another --run "
+                          f"(or continue it with pbrl resume {run_dir / 'log.mcap'})")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if prepare is not None:
+        prepare(run_dir)
+    port = local.port or _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    resolved = {"mode": "client", "connect": [endpoint], "local": asdict(local), **sections}
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
+
+    kids = children(local, sections, run_dir, endpoint)
+    kids[1].argv += recorder_args or []
+    learner = sections["learner"]
+    print(f"pbrl local: run {local.run} in {run_dir}: {learner['algo']} on {learner['env']}, "
+          f"{learner['total_env_steps']:,} env steps, "
+          + (f"{local.budget} labels ({', '.join(local.teachers)})"
+             if learner["reward"] == "model" else "true reward"), flush=True)
+    sup = Supervisor(kids, local.run, run_dir / "logs", max_restarts=local.max_restarts,
+                     backoff_s=local.restart_backoff_s, liveliness_timeout_s=local.liveliness_timeout_s)
+    outcome = "failed to start"
+    monitor = None
+    bus = None
+    try:
+        router = kids[0]
+        sup.start(router)
+        if not _wait_port(port, local.start_timeout_s):
+            raise RuntimeError(f"the router did not listen on {endpoint}: see {run_dir / 'logs' / 'router.log'}")
+        bus = Bus(BusConfig(connect=[endpoint]), local.run, "supervisor", "local")
+        sup.bus = bus
+        monitor = RunMonitor(bus, run_dir / "tensorboard")
+        for child in kids[1:]:
+            sup.start(child)
+            if child.role in ("recorder", "reward-service", "learner") and \
+                    not sup.wait_alive(child, local.start_timeout_s):
+                raise RuntimeError(f"{child.name} did not start: see {run_dir / 'logs' / (child.name + '.log')}")
+        outcome = supervise(sup, monitor, learner["total_env_steps"])
+    except KeyboardInterrupt:
+        outcome = "interrupted"
+    except RuntimeError as exc:
+        outcome = str(exc)
+    finally:
+        summary = monitor.summary() if monitor is not None else {}
+        sup.bus = None
+        if monitor is not None:
+            monitor.close()
+        if bus is not None:
+            bus.close()
+        sup.stop()
+    report(local, run_dir, outcome, summary)
+    return 0 if outcome == "finished" else 1
+
+
+def report(local: LocalConfig, run_dir: Path, outcome: str, summary: dict) -> None:
+    from pbrl.logfile import LogError, LogReader
+
+    print(f"\nrun {local.run}: {outcome}")
+    for key, label in (("env_steps", "env steps"), ("updates", "updates"), ("labels", "labels"),
+                       ("heldout_accuracy", "reward-model held-out accuracy"),
+                       ("env_reward_agreement", "r̂ agreement with the env reward"),
+                       ("eval_return", "final eval return (true reward)")):
+        if key in summary and math.isfinite(summary[key]):
+            print(f"  {label}: {summary[key]:,.3f}".rstrip("0").rstrip("."))
+    log_path = run_dir / "log.mcap"
+    try:
+        with LogReader(log_path) as log:
+            s = log.summary()
+        counts = {}
+        for t in s.topics:
+            kind = t.topic.split("/")[2] if t.topic.count("/") >= 2 else t.topic
+            counts[kind] = counts.get(kind, 0) + t.count
+        print(f"  log: {log_path} ({s.size_bytes / 1e6:.1f} MB, {s.message_count:,} messages: "
+              + ", ".join(f"{k} {v:,}" for k, v in sorted(counts.items())) + ")")
+    except LogError as exc:
+        print(f"  log: {exc}")
+    print(f"  run folder: {run_dir}  (config.yaml, log.mcap, tensorboard/, policy_final.pb, logs/)")
+    if shutil.which("tensorboard") is None:
+        print(f"  curves: pip install tensorboard && tensorboard --logdir {run_dir / 'tensorboard'}")
+    else:
+        print(f"  curves: tensorboard --logdir {run_dir / 'tensorboard'}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""`pbrl local`: a whole run as real processes on loopback, supervised, recorded, restartable."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+from pbrl import schema as S
+from pbrl.logfile import LogReader
+from pbrl.policy_nets import from_message
+
+# a small Pendulum-v1 preference run (about 2 minutes on 2 cores)
+TINY = ["--env", "Pendulum-v1", "--steps", "7000", "--budget", "100",
+        "--set", "local.rounds=10", "--set", "local.restart_backoff_s=0.5",
+        "--set", "learner.sac.hidden=[128,128]", "--set", "learner.sac.batch_size=128",
+        "--set", "learner.sac.learning_starts=1000",
+        "--set", "learner.eval_every_steps=2000", "--set", "learner.publish_every_updates=200",
+        "--set", "reward_service.epochs=30"]
+
+
+def random_return(env_id: str, episodes: int = 3) -> float:
+    env = gym.make(env_id)
+    env.action_space.seed(0)
+    out = []
+    for i in range(episodes):
+        env.reset(seed=10_000 + i)
+        done, total = False, 0.0
+        while not done:
+            _, r, term, trunc, _ = env.step(env.action_space.sample())
+            total += r
+            done = term or trunc
+        out.append(total)
+    return float(np.mean(out))
+
+
+def local(procs, tmp_path, run, *args):
+    return procs.pbrl("local", "--runs-dir", str(tmp_path / "runs"), "--run", run, *TINY, *args,
+                      name=f"local-{run}")
+
+
+def child_pid(run: str, process_id: str) -> int | None:
+    """The PID of the process of ``run`` started with ``--id process_id`` (or ``record``)."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv]
+        if "pbrl.cli" in args and run in args and (process_id in args or
+                                                    (process_id == "recorder" and "record" in args)):
+            return int(entry.name)
+    return None
+
+
+def wait_for(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.5)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def accepted_labels(run_dir: Path) -> int:
+    """Labels the reward service has made durable: the label records of its journal."""
+    from reward_service.store import LABEL, StateStore
+
+    state = run_dir / "state" / "reward-service"
+    if not (state / "journal").exists():
+        return 0
+    return sum(kind == LABEL for kind, _ in StateStore.read_records(state / "journal"))
+
+
+def log_messages(path: Path, pattern: str) -> list:
+    with LogReader(path) as log:
+        return [m for m in log.messages([pattern])]
+
+
+@pytest.mark.timeout(420)
+def test_local_run_finishes_records_everything_and_beats_random(procs, tmp_path):
+    p = local(procs, tmp_path, "tiny")
+    assert procs.wait(p, 400) == 0, procs.output(p)[-4000:]
+    out = procs.output(p)
+    run_dir = tmp_path / "runs" / "tiny"
+    assert "run tiny: finished" in out, out[-3000:]
+
+    log_path = run_dir / "log.mcap"
+    with LogReader(log_path) as log:
+        summary = log.summary()
+    counts = {t.topic.split("/", 2)[2]: t.count for t in summary.topics}   # pbrl/<run>/<key>
+    config = summary.config
+    assert counts.get("traj/actor-0", 0) >= 7000 // 64, counts
+    assert counts.get("queries/issued", 0) >= 100, counts
+    assert counts.get("labels/labeler-oracle", 0) >= 100, counts
+    assert counts.get("acks/labeler-oracle", 0) >= 100, counts
+    assert counts.get("policy/weights", 0) >= 5, counts
+    assert counts.get("reward/model", 0) >= 3, counts
+
+    # the resolved config is in the run folder and in the log
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["learner"]["env"] == "Pendulum-v1" and saved["reward_service"]["budget_total"] == 100
+    assert saved["learner"]["sac"]["hidden"] == [128, 128]
+    assert config["reward_service"]["budget_total"] == 100 and config["local"]["run"] == "tiny"
+
+    # final weights load, TensorBoard events were written
+    weights = S.decode((run_dir / "policy_final.pb").read_bytes(), S.PolicyWeights)
+    from_message(weights)
+    assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+
+    # learned from preferences: the last evaluation on the true reward beats a random policy
+    final = [m.msg for m in log_messages(log_path, "metrics/learner") if "eval_return" in m.msg.values][-1]
+    baseline = random_return("Pendulum-v1")
+    assert final.values["eval_return"] > baseline + 300, (final.values["eval_return"], baseline)
+    assert final.values["reward_model_version"] >= 3
+
+
+@pytest.mark.timeout(480)
+def test_killed_actor_and_reward_service_are_restarted_and_no_acked_label_is_lost(procs, tmp_path):
+    run = "kills"
+    run_dir = tmp_path / "runs" / run
+    p = local(procs, tmp_path, run, "--steps", "6000", "--budget", "100")
+    actor_pid = wait_for(lambda: child_pid(run, "actor-0"), 60, "actor-0 to start")
+    wait_for(lambda: accepted_labels(run_dir) >= 10, 150, "the first labels")
+    os.kill(actor_pid, signal.SIGKILL)
+    wait_for(lambda: (child_pid(run, "actor-0") or actor_pid) != actor_pid, 60, "actor-0 to be restarted")
+    before = accepted_labels(run_dir)
+    service_pid = child_pid(run, "reward-service")
+    os.kill(service_pid, signal.SIGKILL)
+    wait_for(lambda: (child_pid(run, "reward-service") or service_pid) != service_pid, 60,
+             "the reward service to be restarted")
+    wait_for(lambda: accepted_labels(run_dir) > before, 150, "labels after the restart")
+
+    assert procs.wait(p, 400) == 0, procs.output(p)[-4000:]
+    out = procs.output(p)
+    assert re.search(r"actor-0 exited with status -9; restart 1/", out), out[-3000:]
+    assert re.search(r"reward-service exited with status -9; restart 1/", out), out[-3000:]
+
+    log_path = run_dir / "log.mcap"
+    acks = [m.msg for m in log_messages(log_path, "acks/*") if m.msg.accepted]
+    labels = {m.msg.query_id for m in log_messages(log_path, "labels/*")}
+    assert len(acks) >= before
+    missing = [a.query_id for a in acks if a.query_id not in labels]
+    assert not missing, f"acknowledged labels missing from the log: {missing[:10]}"
+    # every label the service made durable (acked or not yet) is in the log too
+    assert accepted_labels(run_dir) <= len(labels)
+    # the restarted actor rejoined: chunks from two incarnations of actor-0
+    incarnations = {m.msg.header.incarnation for m in log_messages(log_path, "traj/actor-0")}
+    assert len(incarnations) == 2
+
+
+@pytest.mark.timeout(240)
+def test_ctrl_c_stops_every_process_and_leaves_the_log_finished(procs, tmp_path):
+    run = "ctrlc"
+    p = local(procs, tmp_path, run, "--steps", "100000")
+    wait_for(lambda: child_pid(run, "actor-0"), 60, "actor-0 to start")
+    wait_for(lambda: accepted_labels(tmp_path / "runs" / run) >= 5, 120, "the first labels")
+    os.killpg(p.pid, signal.SIGINT)   # what the terminal sends on Ctrl-C
+    assert procs.wait(p, 90) == 1, procs.output(p)[-3000:]
+    assert "run ctrlc: interrupted" in procs.output(p)
+    for name in ("router", "recorder", "reward-service", "learner", "labeler-oracle", "actor-0"):
+        assert child_pid(run, name) is None, f"{name} still running"
+    with LogReader(tmp_path / "runs" / run / "log.mcap") as log:   # refuses an unfinished file
+        assert log.summary().message_count > 0
+
+
+def test_local_refuses_bad_settings_by_name(procs, tmp_path):
+    runs = tmp_path / "runs"
+    p = procs.pbrl("local", "--runs-dir", str(runs), "--set", "learner.sac.bogus=1", name="bad1")
+    assert procs.wait(p, 60) == 2
+    assert "unknown key(s) bogus in learner.sac" in procs.output(p)
+    p = procs.pbrl("local", "--runs-dir", str(runs), "--budget", "0", name="bad2")
+    assert procs.wait(p, 60) == 2
+    assert "needs labels" in procs.output(p)
+    assert not runs.exists(), "nothing is created for a refused config"
