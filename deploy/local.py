@@ -1,6 +1,6 @@
 """pbrl local: a whole preference-learning run on this host, each role its own process.
 
-    pbrl local                                       # HalfCheetah-v5, SAC + PEBBLE relabeling,
+    pbrl local                                       # Hopper-v5, SAC + PEBBLE relabeling,
                                                      # an oracle teacher, 200 labels, 20k env steps
     pbrl local --env Pendulum-v1 --steps 6000 --budget 60
     pbrl local --teacher oracle --teacher mistake --actors 2 --seed 3
@@ -49,7 +49,7 @@ ROLE_SECTIONS = {"actor": ActorConfig, "learner": LearnerConfig,
 class LocalConfig:
     run: str = ""                   # run id; "" = local-<date>-<time>
     runs_dir: str = "runs"
-    env: str = "HalfCheetah-v5"
+    env: str = "Hopper-v5"
     algo: str = "sac"
     reward: str = "model"           # model: learn the reward from preferences; env: true reward
     steps: int = 20_000             # env steps the learner trains on
@@ -94,7 +94,10 @@ def profile(cfg: LocalConfig, run_dir: Path) -> dict:
                     "total_env_steps": cfg.steps, "eval_every_steps": max(1000, cfg.steps // 5),
                     "eval_episodes": 3, "save_weights": str(run_dir / "policy_final.pb"),
                     "sac": {"learning_starts": learning_starts}},
+        # pad: an episode that ends early (Hopper falling) still makes a segment, its last step
+        # repeated, so the teacher can prefer staying up
         "reward_service": {"seed": cfg.seed, "budget_total": cfg.budget, "budget_per_round": per_round,
+                           "short_tail": "pad",
                            "round_every_steps": max(1, cfg.steps // cfg.rounds)},
         "actor": {"env": cfg.env, "num_envs": cfg.envs_per_actor,
                   "seed_steps": learning_starts // cfg.actors if cfg.algo == "sac" else 0},
@@ -178,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one key, e.g. learner.sac.lr=1e-3 or local.budget=300; repeatable")
     p.add_argument("--run", help="run id (default local-<date>-<time>)")
     p.add_argument("--runs-dir", help="where run folders go (default runs)")
-    p.add_argument("--env", help="gymnasium environment id (default HalfCheetah-v5)")
+    p.add_argument("--env", help="gymnasium environment id (default Hopper-v5)")
     p.add_argument("--algo", choices=("sac", "ppo"))
     p.add_argument("--reward", choices=("model", "env"), help="learned reward (default) or the env's")
     p.add_argument("--steps", type=int, help="env steps to train on (default 20000)")

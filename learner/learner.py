@@ -278,8 +278,8 @@ class Learner:
 
         last = None
         steps = 0
-        with LogReader(path) as log:
-            for m in log.messages(["policy/weights", "traj/*"]):
+        with LogReader(path) as reader:
+            for m in reader.messages(["policy/weights", "traj/*"]):
                 if m.topic.endswith("/policy/weights"):
                     last = m.msg
                     continue

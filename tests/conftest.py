@@ -108,3 +108,79 @@ def router(procs):
     procs.pbrl("router", "--listen", endpoint, name="router")
     wait_for_port(port)
     return endpoint
+
+
+# ---------------------------------------------------------------- whole runs (pbrl local)
+
+# a small Pendulum-v1 preference run (about 2 minutes on 2 cores)
+TINY = ["--env", "Pendulum-v1", "--steps", "7000", "--budget", "100",
+        "--set", "local.rounds=10", "--set", "local.restart_backoff_s=0.5",
+        "--set", "learner.sac.hidden=[128,128]", "--set", "learner.sac.batch_size=128",
+        "--set", "learner.sac.learning_starts=1000",
+        "--set", "learner.eval_every_steps=2000", "--set", "learner.publish_every_updates=200",
+        "--set", "reward_service.epochs=30"]
+
+
+def random_return(env_id: str, episodes: int = 3) -> float:
+    env = gym.make(env_id)
+    env.action_space.seed(0)
+    out = []
+    for i in range(episodes):
+        env.reset(seed=10_000 + i)
+        done, total = False, 0.0
+        while not done:
+            _, r, term, trunc, _ = env.step(env.action_space.sample())
+            total += r
+            done = term or trunc
+        out.append(total)
+    return float(np.mean(out))
+
+
+def child_pid(run: str, process_id: str) -> int | None:
+    """The PID of the process of ``run`` started with ``--id process_id`` (or ``record``)."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv]
+        if "pbrl.cli" in args and run in args and (process_id in args or
+                                                    (process_id == "recorder" and "record" in args)):
+            return int(entry.name)
+    return None
+
+
+def wait_for(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.5)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def accepted_labels(run_dir: Path) -> int:
+    """Labels the reward service has made durable: the label records of its journal."""
+    from reward_service.store import LABEL, StateStore
+
+    state = run_dir / "state" / "reward-service"
+    if not (state / "journal").exists():
+        return 0
+    return sum(kind == LABEL for kind, _ in StateStore.read_records(state / "journal"))
+
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory) -> Path:
+    """The run folder of one finished TINY preference run (pbrl local), shared by the tests that
+    only read its log."""
+    runs = tmp_path_factory.mktemp("runs")
+    done = subprocess.run([sys.executable, "-m", "pbrl.cli", "local", "--runs-dir", str(runs), "--run", "tiny",
+                           *TINY, "--set", "reward_service.heldout_fraction=0.25"],
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    (runs / "tiny" / "stdout.txt").write_text(done.stdout)
+    return runs / "tiny"

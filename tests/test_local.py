@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import re
 import signal
-import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -13,17 +12,10 @@ import numpy as np
 import pytest
 import yaml
 
+from conftest import TINY, accepted_labels, child_pid, wait_for
 from pbrl import schema as S
 from pbrl.logfile import LogReader
 from pbrl.policy_nets import from_message
-
-# a small Pendulum-v1 preference run (about 2 minutes on 2 cores)
-TINY = ["--env", "Pendulum-v1", "--steps", "7000", "--budget", "100",
-        "--set", "local.rounds=10", "--set", "local.restart_backoff_s=0.5",
-        "--set", "learner.sac.hidden=[128,128]", "--set", "learner.sac.batch_size=128",
-        "--set", "learner.sac.learning_starts=1000",
-        "--set", "learner.eval_every_steps=2000", "--set", "learner.publish_every_updates=200",
-        "--set", "reward_service.epochs=30"]
 
 
 def random_return(env_id: str, episodes: int = 3) -> float:
@@ -46,54 +38,17 @@ def local(procs, tmp_path, run, *args):
                       name=f"local-{run}")
 
 
-def child_pid(run: str, process_id: str) -> int | None:
-    """The PID of the process of ``run`` started with ``--id process_id`` (or ``record``)."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        args = [a.decode(errors="replace") for a in argv]
-        if "pbrl.cli" in args and run in args and (process_id in args or
-                                                    (process_id == "recorder" and "record" in args)):
-            return int(entry.name)
-    return None
-
-
-def wait_for(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.5)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-def accepted_labels(run_dir: Path) -> int:
-    """Labels the reward service has made durable: the label records of its journal."""
-    from reward_service.store import LABEL, StateStore
-
-    state = run_dir / "state" / "reward-service"
-    if not (state / "journal").exists():
-        return 0
-    return sum(kind == LABEL for kind, _ in StateStore.read_records(state / "journal"))
-
-
 def log_messages(path: Path, pattern: str) -> list:
     with LogReader(path) as log:
         return [m for m in log.messages([pattern])]
 
 
-@pytest.mark.timeout(420)
-def test_local_run_finishes_records_everything_and_beats_random(procs, tmp_path):
-    p = local(procs, tmp_path, "tiny")
-    assert procs.wait(p, 400) == 0, procs.output(p)[-4000:]
-    out = procs.output(p)
-    run_dir = tmp_path / "runs" / "tiny"
+@pytest.mark.timeout(660)
+def test_local_run_finishes_records_everything_and_beats_random(tiny_run):
+    run_dir = tiny_run
+    out = (run_dir / "stdout.txt").read_text()
     assert "run tiny: finished" in out, out[-3000:]
+    assert f"run folder: {run_dir}" in out
 
     log_path = run_dir / "log.mcap"
     with LogReader(log_path) as log:
@@ -110,6 +65,7 @@ def test_local_run_finishes_records_everything_and_beats_random(procs, tmp_path)
     # the resolved config is in the run folder and in the log
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert saved["learner"]["env"] == "Pendulum-v1" and saved["reward_service"]["budget_total"] == 100
+    assert saved["reward_service"]["heldout_fraction"] == 0.25
     assert saved["learner"]["sac"]["hidden"] == [128, 128]
     assert config["reward_service"]["budget_total"] == 100 and config["local"]["run"] == "tiny"
 
@@ -157,21 +113,6 @@ def test_killed_actor_and_reward_service_are_restarted_and_no_acked_label_is_los
     # the restarted actor rejoined: chunks from two incarnations of actor-0
     incarnations = {m.msg.header.incarnation for m in log_messages(log_path, "traj/actor-0")}
     assert len(incarnations) == 2
-
-
-@pytest.mark.timeout(240)
-def test_ctrl_c_stops_every_process_and_leaves_the_log_finished(procs, tmp_path):
-    run = "ctrlc"
-    p = local(procs, tmp_path, run, "--steps", "100000")
-    wait_for(lambda: child_pid(run, "actor-0"), 60, "actor-0 to start")
-    wait_for(lambda: accepted_labels(tmp_path / "runs" / run) >= 5, 120, "the first labels")
-    os.killpg(p.pid, signal.SIGINT)   # what the terminal sends on Ctrl-C
-    assert procs.wait(p, 90) == 1, procs.output(p)[-3000:]
-    assert "run ctrlc: interrupted" in procs.output(p)
-    for name in ("router", "recorder", "reward-service", "learner", "labeler-oracle", "actor-0"):
-        assert child_pid(run, name) is None, f"{name} still running"
-    with LogReader(tmp_path / "runs" / run / "log.mcap") as log:   # refuses an unfinished file
-        assert log.summary().message_count > 0
 
 
 def test_local_refuses_bad_settings_by_name(procs, tmp_path):

@@ -1,0 +1,145 @@
+"""Train a policy offline on a run's logged transitions: ``pbrl offline policy FILE --algo iql``.
+
+The transitions come from the log's trajectory chunks (every actor, every policy version). Their
+rewards are the reward ensemble refit from the logged labels (reward_service.offline.refit), or
+the environment's reward with ``--reward env``. The policy trains with torchrl's IQLLoss (or
+CQLLoss) for a number of gradient updates and is evaluated on the true reward, beside a random
+policy on the same episodes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import CQLLoss, IQLLoss, SoftUpdate
+
+from learner.learner import evaluate
+from learner.rewards import RELABEL_BATCH
+from learner.sac import build_qvalue
+from learner.transitions import chunk_to_transitions
+from pbrl.logfile import LogError, LogReader
+from pbrl.policy_nets import build_policy, spec_for_env
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class OfflinePolicyConfig:
+    algo: str = "iql"
+    updates: int = 20_000
+    batch_size: int = 256
+    hidden: list = field(default_factory=lambda: [256, 256])
+    lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    expectile: float = 0.7           # IQL (Kostrikov et al.: 0.7 for locomotion)
+    temperature: float = 3.0         # IQL's advantage temperature (inverse beta)
+    cql_alpha: float = 5.0           # CQL's conservative weight
+    eval_episodes: int = 5
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.algo not in ("iql", "cql"):
+            from pbrl.config import ConfigError
+
+            raise ConfigError(f"offline policy algo {self.algo!r} must be iql or cql")
+
+
+def logged_transitions(path: str) -> tuple[TensorDict, str]:
+    """Every logged transition (torchrl layout) and the env id."""
+    parts, env_id = [], ""
+    with LogReader(path) as log:
+        for m in log.messages(["traj/*"]):
+            parts.append(chunk_to_transitions(m.msg, m.topic))
+            env_id = env_id or m.msg.env_id
+    if not parts:
+        raise LogError(f"{path} has no trajectory chunks (traj/*) to train on")
+    return torch.cat(parts), env_id
+
+
+def relabel(td: TensorDict, model) -> None:
+    """next.reward of every transition from a reward ensemble (its normalised mean)."""
+    out = []
+    with torch.no_grad():
+        for start in range(0, td.shape[0], RELABEL_BATCH):
+            part = td[start:start + RELABEL_BATCH]
+            out.append(model.predict(part["observation"], None if model.state_only else part["action"])[1])
+    td["next", "reward"] = torch.cat(out).unsqueeze(-1)
+
+
+def _loss(cfg: OfflinePolicyConfig, spec, policy):
+    qvalue = build_qvalue(spec, cfg.hidden)
+    if cfg.algo == "iql":
+        value = ValueOperator(MLP(in_features=spec.obs_dim, out_features=1, num_cells=cfg.hidden,
+                                  activation_class=nn.ReLU), in_keys=["observation"])
+        loss = IQLLoss(policy, qvalue, value, num_qvalue_nets=2, loss_function="l2",
+                       temperature=cfg.temperature, expectile=cfg.expectile, deactivate_vmap=True)
+    else:
+        loss = CQLLoss(policy, qvalue, loss_function="l2", alpha_init=1.0, with_lagrange=False,
+                       min_q_weight=cfg.cql_alpha, deactivate_vmap=True)
+    loss.make_value_estimator(gamma=cfg.gamma)
+    return loss
+
+
+def train(path: str, cfg: OfflinePolicyConfig, reward_model=None) -> dict:
+    """Fit the policy; returns its evaluation (true reward) beside a random policy's."""
+    torch.manual_seed(cfg.seed)
+    data, env_id = logged_transitions(path)
+    if reward_model is not None:
+        relabel(data, reward_model)
+    env = gym.make(env_id)
+    spec = spec_for_env(env, "sac", cfg.hidden)
+    if spec.discrete:
+        raise LogError(f"offline {cfg.algo} needs continuous actions; {env_id} has discrete ones")
+    low, high = np.asarray(spec.action_low), np.asarray(spec.action_high)
+    margin = 1e-4 * (high - low)   # a TanhNormal's log-prob is -inf exactly at the bounds
+    data["action"] = data["action"].clamp(torch.as_tensor(low + margin, dtype=torch.float32),
+                                          torch.as_tensor(high - margin, dtype=torch.float32))
+    policy = build_policy(spec)
+    loss = _loss(cfg, spec, policy)
+    target = SoftUpdate(loss, tau=cfg.tau)
+    optim = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]), batch_size=cfg.batch_size,
+                          generator=torch.Generator().manual_seed(cfg.seed))
+    buffer.extend(data.select("observation", "action", ("next", "observation"), ("next", "reward"),
+                              ("next", "done"), ("next", "terminated")))
+    started = time.monotonic()
+    for i in range(cfg.updates):
+        out = loss(buffer.sample())
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        optim.step()
+        target.step()
+        if (i + 1) % 2000 == 0:
+            log.info("%s update %d/%d: %s", cfg.algo, i + 1, cfg.updates,
+                     ", ".join(f"{k} {v.item():.3f}" for k, v in out.items() if k.startswith("loss_")))
+    seconds = time.monotonic() - started
+    returned, _ = evaluate(policy, env_id, cfg.eval_episodes, seed=20_000 + cfg.seed)
+    return {"env": env_id, "transitions": int(data.shape[0]), "updates": cfg.updates,
+            "train_seconds": round(seconds, 1), "eval_return": returned,
+            "random_return": random_return(env, cfg.eval_episodes, 20_000 + cfg.seed),
+            "policy": policy, "spec": spec}
+
+
+def random_return(env: gym.Env, episodes: int, seed: int) -> float:
+    env.action_space.seed(seed)
+    returns = []
+    for i in range(episodes):
+        env.reset(seed=seed + i)
+        done, total = False, 0.0
+        while not done:
+            _, r, term, trunc, _ = env.step(env.action_space.sample())
+            total += float(r)
+            done = term or trunc
+        returns.append(total)
+    return float(np.mean(returns))

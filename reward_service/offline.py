@@ -1,0 +1,177 @@
+"""Refit the reward ensemble from a run's log: ``pbrl offline reward FILE``.
+
+The log holds every issued query (``queries/issued``, both segments), every label (``labels/*``)
+and the service's acks (``acks/*``); a label counts when it was accepted. With a scripted teacher
+(``--teacher mistake --set epsilon=0.1``) every logged query is relabeled by that teacher first: a
+what-if on label noise without rerunning the environment. The fit uses the run's own
+``reward_service`` settings (from the log's config) unless --set overrides them, and the same
+held-out split by query id, so the online model's last version is scored on the same held-out
+labels for comparison. The correlation of r̂ with the env reward is taken over logged steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from labeler.teachers import LabelerConfig, Teacher
+from pbrl.logfile import LogError, LogReader
+from pbrl.reward_nets import RewardEnsemble
+from pbrl.schema import PreferenceQuery, label_value, unpack
+from reward_service.config import RewardServiceConfig
+from reward_service.training import (
+    LabelSet,
+    agreement,
+    fit,
+    preference_logits,
+    set_normaliser,
+)
+
+
+@dataclass
+class LoggedLabels:
+    queries: dict[str, PreferenceQuery] = field(default_factory=dict)   # issued, by id, in order
+    choices: dict[str, int] = field(default_factory=dict)               # accepted label per query id
+    label_msgs: dict = field(default_factory=dict)                      # the accepted Label messages
+    labelers: dict[str, str] = field(default_factory=dict)
+    online: RewardEnsemble | None = None                                 # the last model version
+    config: dict = field(default_factory=dict)
+
+
+def read_labels(path: str) -> LoggedLabels:
+    out = LoggedLabels()
+    sent: dict = {}
+    accepted: set[str] = set()
+    with LogReader(path) as log:
+        out.config = log.summary().config or {}
+        for m in log.messages(["queries/issued", "labels/*", "acks/*", "reward/model"]):
+            msg = m.msg
+            kind = m.topic.split("/")[2]
+            if kind == "queries":
+                out.queries[msg.query_id] = msg
+            elif kind == "labels":
+                sent.setdefault(msg.query_id, msg)   # the first: the service accepts a query's label once
+            elif kind == "acks" and msg.accepted:
+                accepted.add(msg.query_id)
+            elif kind == "reward":
+                out.online = RewardEnsemble.from_snapshot(msg)
+    for qid in out.queries:
+        if qid in accepted and qid in sent:
+            out.label_msgs[qid] = sent[qid]
+            out.choices[qid], out.labelers[qid] = sent[qid].choice, sent[qid].labeler_id
+    if not out.queries:
+        raise LogError(f"{path} has no queries/issued messages: it is not a preference run's log "
+                       "(or it was recorded before queries were logged)")
+    return out
+
+
+def logged_steps(path: str, limit: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Up to ``limit`` logged steps sampled uniformly: obs [S, ...], action [S, ...], env reward [S]."""
+    obs, act, rew = [], [], []
+    with LogReader(path) as log:
+        for m in log.messages(["traj/*"]):
+            obs.append(unpack(m.msg.obs, "obs"))
+            act.append(unpack(m.msg.action, "action"))
+            rew.append(unpack(m.msg.env_reward, "env_reward"))
+    if not obs:
+        raise LogError(f"{path} has no trajectory chunks (traj/*)")
+    o, a, r = np.concatenate(obs), np.concatenate(act), np.concatenate(rew).astype(np.float64)
+    if len(r) > limit:
+        idx = np.sort(rng.choice(len(r), limit, replace=False))
+        o, a, r = o[idx], a[idx], r[idx]
+    return o, a, r
+
+
+@dataclass
+class OfflineReward:
+    model: RewardEnsemble
+    labels: int                      # trainable labels fitted (held-out ones included)
+    heldout: int
+    heldout_accuracy: float          # the refit model on the held-out labels
+    online_heldout_accuracy: float   # the run's last model version on the same labels
+    env_agreement: float             # Pearson r of r̂ with the env reward over logged steps
+    online_env_agreement: float
+    relabeled: int = 0               # queries a teacher answered (with --teacher)
+    changed: int = 0                 # ... whose answer differs from the logged one
+
+    def lines(self) -> list[str]:
+        out = [f"labels: {self.labels} ({self.heldout} held out)",
+               f"held-out preference accuracy: refit {self.heldout_accuracy:.3f}, "
+               f"online model {self.online_heldout_accuracy:.3f}",
+               f"r̂ agreement with the env reward (Pearson r): refit {self.env_agreement:.3f}, "
+               f"online model {self.online_env_agreement:.3f}"]
+        if self.relabeled:
+            out.insert(0, f"relabeled {self.relabeled} queries: {self.changed} answers changed "
+                          f"({self.changed / self.relabeled:.1%})")
+        return out
+
+
+def _accuracy(model: RewardEnsemble | None, left, right, y) -> float:
+    decided = y != 0.5
+    if model is None or not decided.any():
+        return math.nan
+    with torch.no_grad():
+        logits = preference_logits(model, torch.from_numpy(left[decided]), torch.from_numpy(right[decided]))
+    return float(((logits.mean(0) > 0).numpy() == (y[decided] > 0.5)).mean())
+
+
+def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = None) -> OfflineReward:
+    logged = read_labels(path)
+    rng = np.random.default_rng(cfg.seed)
+    choices = dict(logged.choices)
+    relabeled = changed = 0
+    if teacher is not None:
+        judge = Teacher(teacher)
+        try:
+            for qid, query in logged.queries.items():
+                choice = judge.label(query)
+                relabeled += 1
+                changed += qid in logged.choices and choice != logged.choices[qid]
+                choices[qid] = choice
+        finally:
+            judge.close()
+    labels = LabelSet(cfg.state_only, cfg.heldout_fraction)
+    for qid, query in logged.queries.items():
+        value = label_value(choices[qid]) if qid in choices else None
+        if value is not None:
+            labels.add(query, value)
+    if len(labels) < 2:
+        raise LogError(f"{path}: {len(labels)} trainable labels; a fit needs at least 2")
+    data = labels.pair_data(cfg.max_labels)
+    seg = next(iter(logged.queries.values())).left
+    obs_dim = int(np.prod(unpack(seg.obs).shape[1:]))
+    act_dim = int(np.prod(unpack(seg.action).shape[1:]))
+    template = RewardEnsemble(obs_dim, act_dim, cfg.ensemble_size, cfg.hidden_sizes, cfg.state_only,
+                              generator=torch.Generator().manual_seed(cfg.seed))
+    template.set_input_normaliser(np.concatenate([data.left, data.right]).reshape(-1, template.input_dim))
+    result = fit(template, data, cfg, rng)
+    obs, act, env_reward = logged_steps(path, cfg.norm_samples, rng)
+    inputs = result.model.inputs(obs, None if cfg.state_only else act)
+    set_normaliser(result.model, inputs)
+
+    def env_corr(model: RewardEnsemble | None) -> float:
+        if model is None:
+            return math.nan
+        with torch.no_grad():
+            predicted = model.predict(obs, None if model.state_only else act)[1].numpy()
+        return agreement(predicted, env_reward)
+
+    held = data.heldout
+    return OfflineReward(
+        model=result.model, labels=len(data), heldout=int(held.sum()),
+        heldout_accuracy=_accuracy(result.model, data.left[held], data.right[held], data.y[held]),
+        online_heldout_accuracy=_accuracy(logged.online, data.left[held], data.right[held], data.y[held]),
+        env_agreement=env_corr(result.model), online_env_agreement=env_corr(logged.online),
+        relabeled=relabeled, changed=changed)
+
+
+def service_config(log_config: dict, overrides: dict) -> RewardServiceConfig:
+    """The run's reward_service section (from its log) with --set overrides."""
+    from pbrl.config import from_dict, merge
+
+    return from_dict(RewardServiceConfig, merge(log_config.get("reward_service") or {}, overrides),
+                     "reward_service")
+

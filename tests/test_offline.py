@@ -1,0 +1,149 @@
+"""Offline use of a run's log: replay onto the bus, reward refit, offline IQL, report, resume."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, TINY, accepted_labels, child_pid, free_port, wait_for, wait_for_port
+from pbrl.logfile import LogReader
+
+
+def pbrl(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pbrl.cli", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.fixture
+def logged_run(tiny_run) -> Path:
+    """The log of a finished small Pendulum-v1 preference run (pbrl local)."""
+    return tiny_run / "log.mcap"
+
+
+def topic_counts(path: Path) -> dict[str, int]:
+    with LogReader(path) as log:
+        return {t.topic.split("/", 2)[2]: t.count for t in log.summary().topics}
+
+
+@pytest.mark.timeout(900)
+def test_replay_is_recorded_again_message_for_message(procs, tmp_path, logged_run, run_id):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    procs.pbrl("router", "--listen", endpoint, name="router")
+    wait_for_port(port)
+    out = tmp_path / "replayed.mcap"
+    recorder = procs.pbrl("record", "--run", run_id, "--out", str(out), "--connect", endpoint, name="recorder")
+    with LogReader(logged_run) as log:
+        s = log.summary()
+    speed = max(1.0, (s.end_ns - s.start_ns) / 1e9 / 8)    # the whole run in about 8 s
+    started = time.monotonic()
+    done = pbrl("replay", str(logged_run), "--speed", str(speed), "--run", run_id,
+                "--connect", endpoint, "--wait-for", "recorder")
+    elapsed = time.monotonic() - started
+    assert done.returncode == 0, done.stderr[-3000:]
+    os.killpg(recorder.pid, signal.SIGINT)
+    assert procs.wait(recorder, 30) == 0
+
+    original, replayed = topic_counts(logged_run), topic_counts(out)
+    # the new recorder adds its own status and metrics; the replayer adds its status
+    own = lambda t: t.startswith("status/") or t == "metrics/recorder"  # noqa: E731
+    assert {t: n for t, n in original.items() if not own(t)} == \
+           {t: n for t, n in replayed.items() if not own(t)}
+    assert elapsed >= 0.8 * (s.end_ns - s.start_ns) / 1e9 / speed, "replay ran faster than --speed"
+    with LogReader(out) as log:
+        assert log.run_id == run_id
+        chunk = next(log.messages(["traj/*"]))
+        assert chunk.msg.header.run_id == run_id
+
+
+def test_offline_refit_reaches_the_online_models_accuracy(logged_run):
+    done = pbrl("offline", "reward", str(logged_run), "--out", str(logged_run.parent / "refit.pb"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    m = re.search(r"held-out preference accuracy: refit ([\d.]+), online model ([\d.]+)", done.stdout)
+    refit, online = float(m[1]), float(m[2])
+    # stated tolerance: within 0.12 of the online model on the same ~25 held-out labels
+    assert refit >= online - 0.12, done.stdout
+    assert refit >= 0.75, done.stdout
+    corr = re.search(r"env reward \(Pearson r\): refit ([-\d.]+)", done.stdout)
+    assert float(corr[1]) > 0.5, done.stdout
+    assert (logged_run.parent / "refit.pb").stat().st_size > 0
+
+
+def test_relabeling_with_a_mistake_teacher_changes_about_epsilon_of_the_labels(logged_run):
+    done = pbrl("offline", "reward", str(logged_run), "--teacher", "mistake", "--eps", "0.2")
+    assert done.returncode == 0, done.stderr[-3000:]
+    m = re.search(r"relabeled (\d+) queries: (\d+) answers changed", done.stdout)
+    n, changed = int(m[1]), int(m[2])
+    assert n >= 100
+    assert 0.1 <= changed / n <= 0.3, done.stdout    # binomial(100, 0.2): 20 ± 4
+
+
+@pytest.mark.timeout(600)
+def test_offline_iql_on_the_logged_transitions_beats_a_random_policy(logged_run):
+    done = pbrl("offline", "policy", str(logged_run), "--algo", "iql", "--updates", "3000",
+                "--set", "hidden=[128,128]", timeout=560)
+    assert done.returncode == 0, done.stderr[-3000:]
+    m = re.search(r"eval return (-?[\d.]+) \(random policy (-?[\d.]+)\)", done.stdout)
+    assert float(m[1]) > float(m[2]) + 300, done.stdout
+
+
+def test_report_writes_plots_and_a_summary(logged_run, tmp_path):
+    done = pbrl("report", str(logged_run), "--out", str(tmp_path / "report"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    for name in ("returns_vs_steps", "returns_vs_labels", "accuracy_vs_labels", "labels_timeline"):
+        png = (tmp_path / "report" / f"{name}.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, name
+    assert re.search(r"evaluations: \d+; first", done.stdout), done.stdout
+    assert "labeler-oracle: 100 labels" in done.stdout
+    assert (tmp_path / "report" / "summary.txt").read_text().strip() == done.stdout.split("\nplots:")[0].strip()
+
+
+def test_a_truncated_log_is_refused_with_a_pointer_to_recover(logged_run, tmp_path):
+    data = logged_run.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])     # what a killed writer leaves: no summary, no footer
+    for args in (["report", str(cut)], ["offline", "reward", str(cut)], ["resume", str(cut)],
+                 ["offline", "policy", str(cut)], ["replay", str(cut), "--speed", "0"]):
+        done = pbrl(*args, timeout=60)
+        assert done.returncode == 2, (args, done.stdout, done.stderr)
+        assert "pbrl log recover" in done.stderr, (args, done.stderr)
+
+
+@pytest.mark.timeout(600)
+def test_resume_continues_the_label_count_and_links_the_logs(procs, tmp_path):
+    runs = tmp_path / "runs"
+    p = procs.pbrl("local", "--runs-dir", str(runs), "--run", "first", *TINY, name="first")
+    wait_for(lambda: accepted_labels(runs / "first") >= 30, 200, "30 labels")
+    os.killpg(p.pid, signal.SIGINT)   # what the terminal sends on Ctrl-C
+    assert procs.wait(p, 90) == 1, procs.output(p)[-3000:]
+    assert "run first: interrupted" in procs.output(p)
+    for name in ("router", "recorder", "reward-service", "learner", "labeler-oracle", "actor-0"):
+        assert child_pid("first", name) is None, f"{name} still running after Ctrl-C"
+    old_log = runs / "first" / "log.mcap"
+    with LogReader(old_log) as log:           # finished and indexed: LogReader refuses anything else
+        acks = [m.msg for m in log.messages(["acks/*"]) if m.msg.accepted]
+        old_steps = sum(m.msg.obs.shape[0] for m in log.messages(["traj/*"]))
+    carried = len(acks)
+
+    r = procs.pbrl("resume", str(old_log), "--steps", "1500", name="resume")
+    assert procs.wait(r, 400) == 0, procs.output(r)[-4000:]
+    new_log = runs / "first-resumed" / "log.mcap"
+    with LogReader(new_log) as log:
+        meta = log.summary().metadata
+        service = [m.msg.values for m in log.messages(["metrics/reward-service"])]
+        new_acks = [m.msg for m in log.messages(["acks/*"]) if m.msg.accepted]
+        learner = [m.msg.values for m in log.messages(["metrics/learner"])]
+    assert meta["pbrl.resumed_from"]["run_id"] == "first"
+    assert meta["pbrl.resumed_from"]["file"] == str(old_log.resolve())
+    assert service[0]["labels"] >= carried                      # the count starts where it stopped
+    assert new_acks and new_acks[0].labels_total == carried + 1  # and goes on from there
+    assert service[-1]["labels"] <= 100                          # within the old run's budget
+    assert learner[0]["env_steps"] >= old_steps - 64
+    assert learner[-1]["env_steps"] >= old_steps + 1500 - 64
