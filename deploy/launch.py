@@ -34,7 +34,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.status import RunMonitor, supervise
+from deploy.status import run_supervised
 from deploy.supervisor import Child, Supervisor
 from pbrl.bus import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml
@@ -43,7 +43,6 @@ COMMANDS = {"router": "router", "recorder": "record", "reward-service": "reward-
             "learner": "learner", "labeler": "labeler", "actor": "actor"}
 STOP_ORDER = {"actor": 0, "labeler": 0, "learner": 1, "reward-service": 1, "recorder": 2, "router": 3}
 START_ORDER = ["router", "recorder", "reward-service", "learner", "labeler", "actor"]
-WAIT_ALIVE = ("recorder", "reward-service", "learner")
 
 
 @dataclass
@@ -163,34 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     sup = Supervisor(kids, cluster.run, out / "logs", max_restarts=cluster.max_restarts,
                      backoff_s=cluster.restart_backoff_s, liveliness_timeout_s=cluster.liveliness_timeout_s)
     print(f"pbrl launch: run {cluster.run}: " + ", ".join(f"{k.name}@{k.host}" for k in kids), flush=True)
-    bus = monitor = None
-    outcome = "failed to start"
-    try:
-        routers = [k for k in kids if k.role == "router"]
-        for k in routers:
-            sup.start(k)
-        bus = _open_bus(cluster)
-        sup.bus = bus
-        monitor = RunMonitor(bus, out / "tensorboard")
-        for k in kids:
-            if k.role == "router":
-                continue
-            sup.start(k)
-            if k.role in WAIT_ALIVE and not sup.wait_alive(k, cluster.start_timeout_s):
-                raise RuntimeError(f"{k.name} on {k.host} did not start: see {out / 'logs' / (k.name + '.log')}")
-        outcome = supervise(sup, monitor)
-    except KeyboardInterrupt:
-        outcome = "interrupted"
-    except RuntimeError as exc:
-        outcome = str(exc)
-    finally:
-        summary = monitor.summary() if monitor is not None else {}
-        sup.bus = None
-        if monitor is not None:
-            monitor.close()
-        if bus is not None:
-            bus.close()
-        sup.stop()
+    outcome, summary = run_supervised(sup, lambda: _open_bus(cluster), out / "tensorboard",
+                                      cluster.start_timeout_s)
     print(f"\nrun {cluster.run}: {outcome}")
     for key in ("env_steps", "labels", "heldout_accuracy", "eval_return"):
         if key in summary:

@@ -33,7 +33,7 @@ from pathlib import Path
 import yaml
 
 from actors.actor import ActorConfig
-from deploy.status import RunMonitor, supervise
+from deploy.status import run_supervised
 from deploy.supervisor import Child, Supervisor
 from labeler.teachers import TEACHERS, LabelerConfig
 from learner.config import LearnerConfig
@@ -229,35 +229,14 @@ def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | Non
              if learner["reward"] == "model" else "true reward"), flush=True)
     sup = Supervisor(kids, local.run, run_dir / "logs", max_restarts=local.max_restarts,
                      backoff_s=local.restart_backoff_s, liveliness_timeout_s=local.liveliness_timeout_s)
-    outcome = "failed to start"
-    monitor = None
-    bus = None
-    try:
-        router = kids[0]
-        sup.start(router)
+
+    def open_bus() -> Bus:
         if not _wait_port(port, local.start_timeout_s):
             raise RuntimeError(f"the router did not listen on {endpoint}: see {run_dir / 'logs' / 'router.log'}")
-        bus = Bus(BusConfig(connect=[endpoint]), local.run, "supervisor", "local")
-        sup.bus = bus
-        monitor = RunMonitor(bus, run_dir / "tensorboard")
-        for child in kids[1:]:
-            sup.start(child)
-            if child.role in ("recorder", "reward-service", "learner") and \
-                    not sup.wait_alive(child, local.start_timeout_s):
-                raise RuntimeError(f"{child.name} did not start: see {run_dir / 'logs' / (child.name + '.log')}")
-        outcome = supervise(sup, monitor, learner["total_env_steps"])
-    except KeyboardInterrupt:
-        outcome = "interrupted"
-    except RuntimeError as exc:
-        outcome = str(exc)
-    finally:
-        summary = monitor.summary() if monitor is not None else {}
-        sup.bus = None
-        if monitor is not None:
-            monitor.close()
-        if bus is not None:
-            bus.close()
-        sup.stop()
+        return Bus(BusConfig(connect=[endpoint]), local.run, "supervisor", "local")
+
+    outcome, summary = run_supervised(sup, open_bus, run_dir / "tensorboard", local.start_timeout_s,
+                                      learner["total_env_steps"])
     report(local, run_dir, outcome, summary)
     return 0 if outcome == "finished" else 1
 

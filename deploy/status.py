@@ -23,6 +23,8 @@ from deploy.supervisor import Supervisor
 from pbrl import schema as S
 from pbrl.bus import Bus
 
+WAIT_ALIVE = ("recorder", "reward-service", "learner")   # others start only once these are up
+
 # scalars kept out of TensorBoard: counters that only say the process is alive
 _TB_SKIP = {"granted_chunks", "chunks", "policy_version", "pending_chunks"}
 
@@ -144,3 +146,41 @@ def supervise(sup: Supervisor, monitor: RunMonitor, total_steps: int = 0,
     if sup.finished:
         return "finished"
     return sup.failed or "interrupted"
+
+
+def run_supervised(sup: Supervisor, open_bus, tensorboard_dir: Path, start_timeout_s: float,
+                   total_steps: int = 0) -> tuple[str, dict[str, float]]:
+    """The whole life of a supervised run: start the routers, open the supervisor's own bus
+    (``open_bus()``), start every other child in order (waiting for each of WAIT_ALIVE to hold
+    its liveliness token), supervise, then stop everything in order. Returns why it ended and the
+    last summary metrics."""
+    bus = monitor = None
+    outcome = "failed to start"
+    try:
+        for child in sup.children:
+            if child.role == "router":
+                sup.start(child)
+        bus = open_bus()
+        sup.bus = bus
+        monitor = RunMonitor(bus, tensorboard_dir)
+        for child in sup.children:
+            if child.role == "router":
+                continue
+            sup.start(child)
+            if child.role in WAIT_ALIVE and not sup.wait_alive(child, start_timeout_s):
+                raise RuntimeError(f"{child.name} on {child.host} did not start: "
+                                   f"see {sup.log_dir / (child.name + '.log')}")
+        outcome = supervise(sup, monitor, total_steps)
+    except KeyboardInterrupt:
+        outcome = "interrupted"
+    except RuntimeError as exc:
+        outcome = str(exc)
+    finally:
+        summary = monitor.summary() if monitor is not None else {}
+        sup.bus = None
+        if monitor is not None:
+            monitor.close()
+        if bus is not None:
+            bus.close()
+        sup.stop()
+    return outcome, summary

@@ -89,13 +89,10 @@ def _replay(args: argparse.Namespace) -> int:
 def _offline_reward(args: argparse.Namespace) -> int:
     from labeler.teachers import LabelerConfig
     from pbrl.config import from_dict, parse_overrides
-    from pbrl.logfile import LogReader
     from pbrl.schema import encode
     from reward_service.offline import refit, service_config
 
-    with LogReader(args.file) as log:
-        log_config = log.summary().config or {}
-    cfg = service_config(log_config, parse_overrides(args.set))
+    cfg = service_config(args.file, parse_overrides(args.set))
     teacher = None
     if args.teacher:
         values = {"teacher": args.teacher, "seed": args.seed}
@@ -114,7 +111,6 @@ def _offline_reward(args: argparse.Namespace) -> int:
 def _offline_policy(args: argparse.Namespace) -> int:
     from learner.offline import OfflinePolicyConfig, train
     from pbrl.config import from_dict, parse_overrides
-    from pbrl.logfile import LogReader
     from pbrl.policy_nets import to_message
     from pbrl.schema import encode
 
@@ -125,9 +121,7 @@ def _offline_policy(args: argparse.Namespace) -> int:
     if args.reward == "model":
         from reward_service.offline import refit, service_config
 
-        with LogReader(args.file) as log:
-            log_config = log.summary().config or {}
-        fitted = refit(args.file, service_config(log_config, {}))
+        fitted = refit(args.file, service_config(args.file, {}))
         print("\n".join(fitted.lines()))
         model = fitted.model
     result = train(args.file, cfg, model)

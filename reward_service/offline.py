@@ -168,10 +168,12 @@ def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = N
         relabeled=relabeled, changed=changed)
 
 
-def service_config(log_config: dict, overrides: dict) -> RewardServiceConfig:
-    """The run's reward_service section (from its log) with --set overrides."""
+def service_config(path: str, overrides: dict) -> RewardServiceConfig:
+    """The run's reward_service section (from its log's config) with --set overrides."""
     from pbrl.config import from_dict, merge
 
+    with LogReader(path) as log:
+        log_config = log.summary().config or {}
     return from_dict(RewardServiceConfig, merge(log_config.get("reward_service") or {}, overrides),
                      "reward_service")
 

@@ -122,18 +122,12 @@ TINY = ["--env", "Pendulum-v1", "--steps", "7000", "--budget", "100",
 
 
 def random_return(env_id: str, episodes: int = 3) -> float:
-    env = gym.make(env_id)
-    env.action_space.seed(0)
-    out = []
-    for i in range(episodes):
-        env.reset(seed=10_000 + i)
-        done, total = False, 0.0
-        while not done:
-            _, r, term, trunc, _ = env.step(env.action_space.sample())
-            total += r
-            done = term or trunc
-        out.append(total)
-    return float(np.mean(out))
+    """A random policy's mean return on the learner's evaluation seeds."""
+    import gymnasium as gym
+
+    from learner.offline import random_return as mean_random_return
+
+    return mean_random_return(gym.make(env_id), episodes, seed=10_000)
 
 
 def child_pid(run: str, process_id: str) -> int | None:

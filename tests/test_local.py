@@ -7,30 +7,13 @@ import re
 import signal
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 import pytest
 import yaml
 
-from conftest import TINY, accepted_labels, child_pid, wait_for
+from conftest import TINY, accepted_labels, child_pid, random_return, wait_for
 from pbrl import schema as S
 from pbrl.logfile import LogReader
 from pbrl.policy_nets import from_message
-
-
-def random_return(env_id: str, episodes: int = 3) -> float:
-    env = gym.make(env_id)
-    env.action_space.seed(0)
-    out = []
-    for i in range(episodes):
-        env.reset(seed=10_000 + i)
-        done, total = False, 0.0
-        while not done:
-            _, r, term, trunc, _ = env.step(env.action_space.sample())
-            total += r
-            done = term or trunc
-        out.append(total)
-    return float(np.mean(out))
 
 
 def local(procs, tmp_path, run, *args):
