@@ -236,7 +236,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `pbrl log info f | head` ends quietly
     verbose = bool(argv) and argv[0] in ("-v", "--verbose")
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
@@ -247,6 +246,10 @@ def main(argv: list[str] | None = None) -> int:
 
     rest = argv[1:] if verbose else argv
     command = rest[0] if rest else ""
+    if command == "log":
+        # `pbrl log info f | head` ends quietly. Only here: a process with a zenoh session must
+        # keep Python's SIG_IGN, or a peer that resets a TCP connection kills it without a word.
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     try:
         if command in ROLE_COMMANDS:
             import importlib

@@ -99,7 +99,7 @@ class OfflineReward:
 
     def lines(self) -> list[str]:
         out = [f"labels: {self.labels} ({self.heldout} held out)",
-               f"held-out preference accuracy: refit {self.heldout_accuracy:.3f}, "
+               f"held-out preference accuracy (on the logged answers): refit {self.heldout_accuracy:.3f}, "
                f"online model {self.online_heldout_accuracy:.3f}",
                f"r̂ agreement with the env reward (Pearson r): refit {self.env_agreement:.3f}, "
                f"online model {self.online_env_agreement:.3f}"]
@@ -133,11 +133,16 @@ def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = N
                 choices[qid] = choice
         finally:
             judge.close()
-    labels = LabelSet(cfg.state_only, cfg.heldout_fraction)
-    for qid, query in logged.queries.items():
-        value = label_value(choices[qid]) if qid in choices else None
-        if value is not None:
-            labels.add(query, value)
+
+    def label_set(answers: dict[str, int]) -> LabelSet:
+        out = LabelSet(cfg.state_only, cfg.heldout_fraction)
+        for qid, query in logged.queries.items():
+            value = label_value(answers[qid]) if qid in answers else None
+            if value is not None:
+                out.add(query, value)
+        return out
+
+    labels = label_set(choices)
     if len(labels) < 2:
         raise LogError(f"{path}: {len(labels)} trainable labels; a fit needs at least 2")
     data = labels.pair_data(cfg.max_labels)
@@ -159,11 +164,14 @@ def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = N
             predicted = model.predict(obs, None if model.state_only else act)[1].numpy()
         return agreement(predicted, env_reward)
 
-    held = data.heldout
+    # held-out accuracy is against the logged answers, also when a teacher relabeled the training set
+    truth = data if teacher is None else label_set(logged.choices).pair_data(cfg.max_labels)
+    held = truth.heldout
+    left, right, y = truth.left[held], truth.right[held], truth.y[held]
     return OfflineReward(
         model=result.model, labels=len(data), heldout=int(held.sum()),
-        heldout_accuracy=_accuracy(result.model, data.left[held], data.right[held], data.y[held]),
-        online_heldout_accuracy=_accuracy(logged.online, data.left[held], data.right[held], data.y[held]),
+        heldout_accuracy=_accuracy(result.model, left, right, y),
+        online_heldout_accuracy=_accuracy(logged.online, left, right, y),
         env_agreement=env_corr(result.model), online_env_agreement=env_corr(logged.online),
         relabeled=relabeled, changed=changed)
 

@@ -134,3 +134,7 @@ def test_bad_command_line_is_a_clear_error(capsys):
     with pytest.raises(SystemExit):
         main(["labeler", "--run", "r", "--teacher", "grumpy"])
     assert "invalid choice: 'grumpy'" in capsys.readouterr().err
+    # a role keeps Python's SIGPIPE handling: with the default action a TCP peer's reset kills it
+    import signal
+
+    assert signal.getsignal(signal.SIGPIPE) == signal.SIG_IGN

@@ -66,7 +66,7 @@ def test_replay_is_recorded_again_message_for_message(procs, tmp_path, logged_ru
 def test_offline_refit_reaches_the_online_models_accuracy(logged_run):
     done = pbrl("offline", "reward", str(logged_run), "--out", str(logged_run.parent / "refit.pb"))
     assert done.returncode == 0, done.stderr[-3000:]
-    m = re.search(r"held-out preference accuracy: refit ([\d.]+), online model ([\d.]+)", done.stdout)
+    m = re.search(r"held-out preference accuracy \(on the logged answers\): refit ([\d.]+), online model ([\d.]+)", done.stdout)
     refit, online = float(m[1]), float(m[2])
     # stated tolerance: within 0.12 of the online model on the same ~25 held-out labels
     assert refit >= online - 0.12, done.stdout
@@ -87,7 +87,7 @@ def test_relabeling_with_a_mistake_teacher_changes_about_epsilon_of_the_labels(l
 
 @pytest.mark.timeout(600)
 def test_offline_iql_on_the_logged_transitions_beats_a_random_policy(logged_run):
-    done = pbrl("offline", "policy", str(logged_run), "--algo", "iql", "--updates", "3000",
+    done = pbrl("offline", "policy", str(logged_run), "--algo", "iql", "--updates", "6000",
                 "--set", "hidden=[128,128]", timeout=560)
     assert done.returncode == 0, done.stderr[-3000:]
     m = re.search(r"eval return (-?[\d.]+) \(random policy (-?[\d.]+)\)", done.stdout)
