@@ -30,9 +30,13 @@ _TB_SKIP = {"granted_chunks", "chunks", "policy_version", "pending_chunks"}
 
 
 class RunMonitor:
-    def __init__(self, bus: Bus, tensorboard_dir: Path | None = None):
-        self._metrics = bus.subscribe(bus.topics.metrics("*"), S.Metrics, capacity=4096)
+    """The newest metrics of every source (``bus`` given: from metrics/*, see :meth:`poll`; else
+    fed with :meth:`take`), written as TensorBoard scalars when ``tensorboard_dir`` is given."""
+
+    def __init__(self, bus: Bus | None, tensorboard_dir: Path | None = None):
+        self._metrics = bus.subscribe(bus.topics.metrics("*"), S.Metrics, capacity=4096) if bus else None
         self.latest: dict[str, tuple[str, int, dict[str, float]]] = {}   # source -> (role, step, values)
+        self.scalars = 0
         self.writer = None
         if tensorboard_dir is not None:
             from tensorboardX import SummaryWriter
@@ -40,17 +44,20 @@ class RunMonitor:
             self.writer = SummaryWriter(str(tensorboard_dir), flush_secs=5)
 
     def poll(self) -> None:
-        for got in self._metrics.drain(4096):
-            m = got.msg
-            source = m.header.source_id
-            values = dict(m.values)
-            self.latest[source] = (m.role, int(m.step), values)
-            if self.writer is None or m.role not in ("learner", "reward-service"):
-                continue
-            wall = m.header.stamp_ns / 1e9
-            for name, value in values.items():
-                if name not in _TB_SKIP and math.isfinite(value):
-                    self.writer.add_scalar(f"{m.role}/{name}", value, int(m.step), walltime=wall)
+        if self._metrics is not None:
+            for got in self._metrics.drain(4096):
+                self.take(got.msg)
+
+    def take(self, m: S.Metrics) -> None:
+        values = dict(m.values)
+        self.latest[m.header.source_id] = (m.role, int(m.step), values)
+        if self.writer is None or m.role not in ("learner", "reward-service"):
+            return
+        wall = m.header.stamp_ns / 1e9
+        for name, value in values.items():
+            if name not in _TB_SKIP and math.isfinite(value):
+                self.writer.add_scalar(f"{m.role}/{name}", value, int(m.step), walltime=wall)
+                self.scalars += 1
 
     def values(self, role: str) -> dict[str, float]:
         """The newest metrics of the first source of ``role`` (the learner, the reward service)."""

@@ -136,6 +136,38 @@ def _offline_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tensorboard(args: argparse.Namespace) -> int:
+    from deploy.status import RunMonitor
+
+    if args.file:
+        from pbrl.logfile import LogReader
+
+        monitor = RunMonitor(None, args.out)
+        with LogReader(args.file) as log:
+            run_id = log.run_id
+            for m in log.messages(["metrics/*"]):
+                monitor.take(m.msg)
+        monitor.close()
+        print(f"wrote {monitor.scalars} scalars of run {run_id} to {args.out}")
+        return 0
+    if not args.run:
+        raise ConfigError("pbrl tensorboard: give a log FILE, or --run RUN to follow a live run")
+    from pbrl.bus import Bus
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with Bus(bus_config_from_args(args), args.run, "supervisor", args.id) as bus:
+        monitor = RunMonitor(bus, args.out)
+        print(f"writing TensorBoard scalars of run {args.run} to {args.out} until Ctrl-C", flush=True)
+        while not stop.wait(0.5):
+            monitor.poll()
+        monitor.poll()
+        monitor.close()
+    print(f"wrote {monitor.scalars} scalars to {args.out}")
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -216,6 +248,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a key: hidden, batch_size, lr, expectile, temperature, cql_alpha, ...")
     q.add_argument("--out", help="write the policy (PolicyWeights) to this file")
     q.set_defaults(func=_offline_policy)
+
+    p = sub.add_parser("tensorboard", help="TensorBoard scalars of a live run (--run) or of a log (FILE)")
+    add_bus_arguments(p)
+    p.add_argument("file", nargs="?", help="MCAP log to convert (omit with --run)")
+    p.add_argument("--run", help="follow this live run until Ctrl-C")
+    p.add_argument("--id", default="tensorboard", help="this process's id on the bus")
+    p.add_argument("--out", required=True, help="TensorBoard log directory")
+    p.set_defaults(func=_tensorboard)
 
     p = sub.add_parser("report", help="PNG plots and a text summary of a run from its log")
     p.add_argument("file")

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import TINY, accepted_labels, child_pid, random_return, wait_for
+from conftest import TINY, accepted_labels, child_pid, random_return, tensorboard_scalars, wait_for
 from pbrl import schema as S
 from pbrl.logfile import LogReader
 from pbrl.policy_nets import from_message
@@ -55,7 +55,12 @@ def test_local_run_finishes_records_everything_and_beats_random(tiny_run):
     # final weights load, TensorBoard events were written
     weights = S.decode((run_dir / "policy_final.pb").read_bytes(), S.PolicyWeights)
     from_message(weights)
-    assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+    scalars = tensorboard_scalars(run_dir / "tensorboard")
+    for tag in ("learner/eval_return", "learner/eval_predicted_return", "learner/train_return",
+                "learner/loss/critic", "learner/updates_per_s", "reward-service/heldout_accuracy",
+                "reward-service/env_reward_agreement", "reward-service/labels", "reward-service/train_loss"):
+        assert scalars.get(tag), f"no TensorBoard scalar {tag}: {sorted(scalars)}"
+    assert max(v for _, v in scalars["reward-service/labels"]) == 100
 
     # learned from preferences: the last evaluation on the true reward beats a random policy
     final = [m.msg for m in log_messages(log_path, "metrics/learner") if "eval_return" in m.msg.values][-1]

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, TINY, accepted_labels, child_pid, free_port, wait_for, wait_for_port
+from conftest import (REPO, TINY, accepted_labels, child_pid, free_port, tensorboard_scalars, wait_for,
+                      wait_for_port)
 from pbrl.logfile import LogReader
 
 
@@ -105,11 +106,22 @@ def test_report_writes_plots_and_a_summary(logged_run, tmp_path):
     assert (tmp_path / "report" / "summary.txt").read_text().strip() == done.stdout.split("\nplots:")[0].strip()
 
 
+def test_tensorboard_scalars_from_a_log(logged_run, tmp_path):
+    done = pbrl("tensorboard", str(logged_run), "--out", str(tmp_path / "tb"))
+    assert done.returncode == 0, done.stderr[-3000:]
+    scalars = tensorboard_scalars(tmp_path / "tb")
+    with LogReader(logged_run) as log:
+        evals = [m.msg for m in log.messages(["metrics/learner"]) if "eval_return" in m.msg.values]
+    assert [v for _, v in scalars["learner/eval_return"]] == pytest.approx([m.values["eval_return"] for m in evals])
+    assert [s for s, _ in scalars["learner/eval_return"]] == [m.step for m in evals]
+
+
 def test_a_truncated_log_is_refused_with_a_pointer_to_recover(logged_run, tmp_path):
     data = logged_run.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])     # what a killed writer leaves: no summary, no footer
     for args in (["report", str(cut)], ["offline", "reward", str(cut)], ["resume", str(cut)],
+                 ["tensorboard", str(cut), "--out", str(tmp_path / "tb")],
                  ["offline", "policy", str(cut)], ["replay", str(cut), "--speed", "0"]):
         done = pbrl(*args, timeout=60)
         assert done.returncode == 2, (args, done.stdout, done.stderr)
