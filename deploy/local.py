@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import math
 import shutil
-import socket
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -39,6 +38,7 @@ from labeler.teachers import TEACHERS, LabelerConfig
 from learner.config import LearnerConfig
 from pbrl.bus import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
+from pbrl.ports import free_port, wait_for_port
 from reward_service.config import RewardServiceConfig
 
 ROLE_SECTIONS = {"actor": ActorConfig, "learner": LearnerConfig,
@@ -131,28 +131,12 @@ def resolve(file_values: dict, overrides: dict, flags: dict) -> tuple[LocalConfi
     return local, sections
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_port(port: int, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return True
-        time.sleep(0.1)
-    return False
-
-
 def children(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str) -> list[Child]:
     config = str(run_dir / "config.yaml")
     common = ["--run", local.run, "--config", config]
     out = [
         Child("router", "router", ["router", "--listen", endpoint], announces=False, stop_order=3),
-        Child("recorder", "recorder", ["record", *common[:2], "--connect", endpoint, "--out",
+        Child("recorder", "recorder", ["record", "--run", local.run, "--connect", endpoint, "--out",
                                        str(run_dir / "log.mcap"), "--run-config", config], stop_order=2),
     ]
     if sections["learner"]["reward"] == "model":
@@ -215,7 +199,7 @@ def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | Non
     run_dir.mkdir(parents=True, exist_ok=True)
     if prepare is not None:
         prepare(run_dir)
-    port = local.port or _free_port()
+    port = local.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     resolved = {"mode": "client", "connect": [endpoint], "local": asdict(local), **sections}
     (run_dir / "config.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
@@ -231,8 +215,10 @@ def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | Non
                      backoff_s=local.restart_backoff_s, liveliness_timeout_s=local.liveliness_timeout_s)
 
     def open_bus() -> Bus:
-        if not _wait_port(port, local.start_timeout_s):
-            raise RuntimeError(f"the router did not listen on {endpoint}: see {run_dir / 'logs' / 'router.log'}")
+        try:
+            wait_for_port(port, local.start_timeout_s)
+        except TimeoutError:
+            raise RuntimeError(f"the router did not listen on {endpoint}: see {run_dir / 'logs' / 'router.log'}") from None
         return Bus(BusConfig(connect=[endpoint]), local.run, "supervisor", "local")
 
     outcome, summary = run_supervised(sup, open_bus, run_dir / "tensorboard", local.start_timeout_s,

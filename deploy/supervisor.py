@@ -146,11 +146,8 @@ class Supervisor:
         else:
             child.state = "failed"
             self._note(f"{child.name} {why}; not restarted")
-            if child.final or not child.restart or child.role in ("router", "recorder"):
-                self.failed = f"{child.name} {why} (log: {self.log_dir / (child.name + '.log')})"
-            elif child.restart:
-                self.failed = f"{child.name} {why} after {child.restarts} restarts " \
-                              f"(log: {self.log_dir / (child.name + '.log')})"
+            tries = f" after {child.restarts} restarts" if child.restarts else ""
+            self.failed = f"{child.name} {why}{tries} (log: {self.log_dir / (child.name + '.log')})"
 
     # -- watching
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,23 +12,9 @@ from pathlib import Path
 
 import pytest
 
+from pbrl.ports import free_port, wait_for_port  # noqa: F401  (the tests import them from here)
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listened on 127.0.0.1:{port} within {timeout} s")
 
 
 class Processes:
@@ -164,7 +149,6 @@ def accepted_labels(run_dir: Path) -> int:
     if not (state / "journal").exists():
         return 0
     return sum(kind == LABEL for kind, _ in StateStore.read_records(state / "journal"))
-
 
 
 @pytest.fixture(scope="session")

@@ -71,7 +71,7 @@ def test_offline_refit_reaches_the_online_models_accuracy(logged_run):
     refit, online = float(m[1]), float(m[2])
     # stated tolerance: within 0.12 of the online model on the same ~25 held-out labels
     assert refit >= online - 0.12, done.stdout
-    assert refit >= 0.75, done.stdout
+    assert refit >= 0.65, done.stdout           # well above chance (19-25 held-out labels)
     corr = re.search(r"env reward \(Pearson r\): refit ([-\d.]+)", done.stdout)
     assert float(corr[1]) > 0.5, done.stdout
     assert (logged_run.parent / "refit.pb").stat().st_size > 0

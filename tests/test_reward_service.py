@@ -99,6 +99,18 @@ class Client:
         assert got.msg.query_id == query_id
         return got.msg
 
+    def watch_service(self):
+        return self.bus.subscribe(self.bus.topics.status("reward-service", "*"), S.ProcessStatus)
+
+    @staticmethod
+    def wait_running(statuses, within: float = 30.0) -> None:
+        """Until a service reports RUNNING, which it does once its subscriptions are declared: a
+        label published after that reaches it (declarations and data come in order)."""
+        got = statuses.get(timeout=within)
+        while got is not None and got.msg.state != S.ProcessStatus.RUNNING:
+            got = statuses.get(timeout=within)
+        assert got is not None, "the restarted reward service never reported RUNNING"
+
     def close(self):
         self.bus.close()
 
@@ -154,8 +166,11 @@ def test_kill_9_and_restart_keeps_every_acknowledged_label(procs, router, run_id
     held = client.pull_wait()  # leased, not answered yet
     procs.stop(service, signal.SIGKILL)
 
+    statuses = client.watch_service()
+    time.sleep(0.3)  # the subscription reaches the router
     start_service(procs, router, run_id, state, "acquisition_size=4", "refit_between_acquisitions=false",
                   name="reward-again")
+    client.wait_running(statuses)
     for qid in acked:
         ack = client.answer(qid, S.Choice.RIGHT)
         assert not ack.accepted and ack.reason.startswith("duplicate"), ack.reason
