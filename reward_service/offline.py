@@ -6,7 +6,9 @@ and the service's acks (``acks/*``); a label counts when it was accepted. With a
 what-if on label noise without rerunning the environment. The fit uses the run's own
 ``reward_service`` settings (from the log's config) unless --set overrides them, and the same
 held-out split by query id, so the online model's last version is scored on the same held-out
-labels for comparison. The correlation of r̂ with the env reward is taken over logged steps.
+labels for comparison; as the held-out set of a small run is small, both models are also scored on
+2,000 random pairs of logged segments judged by the env reward. The correlation of r̂ with the env
+reward is taken over logged steps.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from reward_service.training import (
     agreement,
     fit,
     preference_logits,
+    segment_inputs,
     set_normaliser,
 )
 
@@ -85,6 +88,35 @@ def logged_steps(path: str, limit: int, rng: np.random.Generator) -> tuple[np.nd
     return o, a, r
 
 
+JUDGED_PAIRS = 2000
+
+
+def judged_accuracy(model: RewardEnsemble | None, segments: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    pairs: tuple[np.ndarray, np.ndarray]) -> float:
+    """How often the model orders random pairs of logged segments as their env-reward returns do
+    (ties left out): a large, label-free test set, the same for every model scored."""
+    if model is None:
+        return math.nan
+    obs, act, returns = segments
+    x = torch.from_numpy(segment_inputs(obs, act, model.state_only))
+    with torch.no_grad():
+        predicted = model.segment_returns(x).mean(0).numpy()
+    i, j = pairs
+    decided = returns[i] != returns[j]
+    return float(((predicted[i] > predicted[j]) == (returns[i] > returns[j]))[decided].mean())
+
+
+def logged_segments(queries) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """obs [S, H, ...], action [S, H, ...], env-reward return [S] of every queried segment."""
+    obs, act, ret = [], [], []
+    for q in queries:
+        for seg in (q.left, q.right):
+            obs.append(unpack(seg.obs, "obs"))
+            act.append(unpack(seg.action, "action"))
+            ret.append(float(unpack(seg.env_reward, "env_reward").sum()))
+    return np.stack(obs), np.stack(act), np.asarray(ret)
+
+
 @dataclass
 class OfflineReward:
     model: RewardEnsemble
@@ -94,6 +126,8 @@ class OfflineReward:
     online_heldout_accuracy: float   # the run's last model version on the same labels
     env_agreement: float             # Pearson r of r̂ with the env reward over logged steps
     online_env_agreement: float
+    judged_accuracy: float           # on JUDGED_PAIRS random pairs of logged segments (env reward judges)
+    online_judged_accuracy: float
     relabeled: int = 0               # queries a teacher answered (with --teacher)
     changed: int = 0                 # ... whose answer differs from the logged one
 
@@ -101,6 +135,8 @@ class OfflineReward:
         out = [f"labels: {self.labels} ({self.heldout} held out)",
                f"held-out preference accuracy (on the logged answers): refit {self.heldout_accuracy:.3f}, "
                f"online model {self.online_heldout_accuracy:.3f}",
+               f"preference accuracy on {JUDGED_PAIRS:,} random pairs of logged segments, judged by "
+               f"the env reward: refit {self.judged_accuracy:.3f}, online model {self.online_judged_accuracy:.3f}",
                f"r̂ agreement with the env reward (Pearson r): refit {self.env_agreement:.3f}, "
                f"online model {self.online_env_agreement:.3f}"]
         if self.relabeled:
@@ -168,11 +204,15 @@ def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = N
     truth = data if teacher is None else label_set(logged.choices).pair_data(cfg.max_labels)
     held = truth.heldout
     left, right, y = truth.left[held], truth.right[held], truth.y[held]
+    segments = logged_segments(logged.queries.values())
+    pairs = (rng.integers(len(segments[2]), size=JUDGED_PAIRS), rng.integers(len(segments[2]), size=JUDGED_PAIRS))
     return OfflineReward(
         model=result.model, labels=len(data), heldout=int(held.sum()),
         heldout_accuracy=_accuracy(result.model, left, right, y),
         online_heldout_accuracy=_accuracy(logged.online, left, right, y),
         env_agreement=env_corr(result.model), online_env_agreement=env_corr(logged.online),
+        judged_accuracy=judged_accuracy(result.model, segments, pairs),
+        online_judged_accuracy=judged_accuracy(logged.online, segments, pairs),
         relabeled=relabeled, changed=changed)
 
 

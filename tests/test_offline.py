@@ -67,11 +67,14 @@ def test_replay_is_recorded_again_message_for_message(procs, tmp_path, logged_ru
 def test_offline_refit_reaches_the_online_models_accuracy(logged_run):
     done = pbrl("offline", "reward", str(logged_run), "--out", str(logged_run.parent / "refit.pb"))
     assert done.returncode == 0, done.stderr[-3000:]
-    m = re.search(r"held-out preference accuracy \(on the logged answers\): refit ([\d.]+), online model ([\d.]+)", done.stdout)
+    assert re.search(r"held-out preference accuracy \(on the logged answers\): refit [\d.]+, online model [\d.]+",
+                     done.stdout), done.stdout
+    m = re.search(r"random pairs of logged segments, judged by the env reward: refit ([\d.]+), online model ([\d.]+)",
+                  done.stdout)
     refit, online = float(m[1]), float(m[2])
-    # stated tolerance: within 0.12 of the online model on the same ~25 held-out labels
-    assert refit >= online - 0.12, done.stdout
-    assert refit >= 0.65, done.stdout           # well above chance (19-25 held-out labels)
+    # stated tolerance: within 0.05 of the online model's accuracy on the same 2,000 judged pairs
+    assert refit >= online - 0.05, done.stdout
+    assert refit >= 0.7, done.stdout
     corr = re.search(r"env reward \(Pearson r\): refit ([-\d.]+)", done.stdout)
     assert float(corr[1]) > 0.5, done.stdout
     assert (logged_run.parent / "refit.pb").stat().st_size > 0
