@@ -41,7 +41,6 @@ from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml
 
 COMMANDS = {"router": "router", "recorder": "record", "reward-service": "reward-service",
             "learner": "learner", "labeler": "labeler", "actor": "actor"}
-STOP_ORDER = {"actor": 0, "labeler": 0, "learner": 1, "reward-service": 1, "recorder": 2, "router": 3}
 START_ORDER = ["router", "recorder", "reward-service", "learner", "labeler", "actor"]
 
 
@@ -133,7 +132,6 @@ def _child(cluster: ClusterConfig, host_name: str, host: HostEntry, prefix: list
     return Child(name, entry.role, argv, host=host_name, prefix=prefix, workdir=host.workdir,
                  python=host.python, restart=entry.restart,
                  final=entry.role == "learner" if entry.final is None else entry.final,
-                 announces=entry.role != "router", stop_order=STOP_ORDER[entry.role],
                  env={str(k): str(v) for k, v in entry.env.items()})
 
 

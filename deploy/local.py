@@ -135,9 +135,9 @@ def children(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str) -
     config = str(run_dir / "config.yaml")
     common = ["--run", local.run, "--config", config]
     out = [
-        Child("router", "router", ["router", "--listen", endpoint], announces=False, stop_order=3),
+        Child("router", "router", ["router", "--listen", endpoint]),
         Child("recorder", "recorder", ["record", "--run", local.run, "--connect", endpoint, "--out",
-                                       str(run_dir / "log.mcap"), "--run-config", config], stop_order=2),
+                                       str(run_dir / "log.mcap"), "--run-config", config]),
     ]
     if sections["learner"]["reward"] == "model":
         out.append(Child("reward-service", "reward-service",
@@ -148,12 +148,10 @@ def children(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str) -
         for teacher in local.teachers:
             seen[teacher] = seen.get(teacher, 0) + 1
             name = f"labeler-{teacher}" + (f"-{seen[teacher]}" if seen[teacher] > 1 else "")
-            out.append(Child(name, "labeler", ["labeler", *common, "--id", name, "--teacher", teacher],
-                             stop_order=0))
+            out.append(Child(name, "labeler", ["labeler", *common, "--id", name, "--teacher", teacher]))
     for i in range(local.actors):
         seed = sections["actor"]["seed"] * 1000 + local.seed * 100 + i
-        out.append(Child(f"actor-{i}", "actor", ["actor", *common, "--id", f"actor-{i}", "--seed", str(seed)],
-                         stop_order=0))
+        out.append(Child(f"actor-{i}", "actor", ["actor", *common, "--id", f"actor-{i}", "--seed", str(seed)]))
     return out
 
 

@@ -27,6 +27,8 @@ from pathlib import Path
 log = logging.getLogger("supervisor")
 
 STOP_TIMEOUT_S = 20.0
+# lower stops first: what produces data, then what consumes it, the recorder after all of them
+STOP_ORDER = {"actor": 0, "labeler": 0, "learner": 1, "reward-service": 1, "recorder": 2, "router": 3}
 
 
 @dataclass
@@ -40,8 +42,6 @@ class Child:
     python: str = ""                # remote: the python that has pbrl; "" = this interpreter
     restart: bool = True
     final: bool = False             # its exit with status 0 ends the run
-    announces: bool = True          # holds a liveliness token (the router does not)
-    stop_order: int = 1             # lower stops first: actors/labelers 0, services 1, recorder 2, router 3
     env: dict[str, str] = field(default_factory=dict)
     # state
     proc: subprocess.Popen | None = None
@@ -52,6 +52,15 @@ class Child:
     next_start: float | None = None
     state: str = "pending"          # pending, running, restarting, exited, failed, stopped
     exit_codes: list[int] = field(default_factory=list)
+
+    @property
+    def announces(self) -> bool:
+        """Holds a liveliness token (every role but the router)."""
+        return self.role != "router"
+
+    @property
+    def stop_order(self) -> int:
+        return STOP_ORDER.get(self.role, 1)
 
     @property
     def remote(self) -> bool:

@@ -39,7 +39,6 @@ class LoggedLabels:
     queries: dict[str, PreferenceQuery] = field(default_factory=dict)   # issued, by id, in order
     choices: dict[str, int] = field(default_factory=dict)               # accepted label per query id
     label_msgs: dict = field(default_factory=dict)                      # the accepted Label messages
-    labelers: dict[str, str] = field(default_factory=dict)
     online: RewardEnsemble | None = None                                 # the last model version
     config: dict = field(default_factory=dict)
 
@@ -64,7 +63,7 @@ def read_labels(path: str) -> LoggedLabels:
     for qid in out.queries:
         if qid in accepted and qid in sent:
             out.label_msgs[qid] = sent[qid]
-            out.choices[qid], out.labelers[qid] = sent[qid].choice, sent[qid].labeler_id
+            out.choices[qid] = sent[qid].choice
     if not out.queries:
         raise LogError(f"{path} has no queries/issued messages: it is not a preference run's log "
                        "(or it was recorded before queries were logged)")
