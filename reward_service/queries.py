@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pbrl.schema import Choice, Label, PreferenceQuery, decode, encode, label_value
+from pbrl.schema import Choice, Label, PreferenceQuery, encode, label_value
 from reward_service.config import RewardServiceConfig
 from reward_service.store import LABEL, LEASE, QUERY, StateStore
 
@@ -26,6 +26,12 @@ log = logging.getLogger(__name__)
 class Lease:
     labeler: str
     expires_ns: int
+
+
+def _sequence_number(query_id: str) -> int:
+    """n of an id ``q<n>`` made by :meth:`QueryBook.next_ids`; -1 for any other id."""
+    digits = query_id[1:]
+    return int(digits) if query_id.startswith("q") and digits.isdigit() else -1
 
 
 def _when(ns: int) -> str:
@@ -51,17 +57,18 @@ class QueryBook:
         self._replay()
 
     def _replay(self) -> None:
-        for kind, payload in self.store.records:
-            if kind == QUERY:
-                q = decode(payload, PreferenceQuery, str(self.store.path))
+        for record in self.store.records:
+            if record.kind == QUERY:
+                q = record.message
                 self.pending[q.query_id] = q
-                self.issued += 1
-            elif kind == LEASE:
-                rec = json.loads(payload)
-                if rec["q"] in self.pending:
-                    self.leases[rec["q"]] = Lease(rec["l"], rec["exp"])
-            elif kind == LABEL:
-                label = decode(payload, Label, str(self.store.path))
+                # a repaired journal may lack a query: never hand its id out again
+                self.issued = max(self.issued + 1, _sequence_number(q.query_id) + 1)
+            elif record.kind == LEASE:
+                lease = record.message
+                if lease["q"] in self.pending:
+                    self.leases[lease["q"]] = Lease(lease["l"], lease["exp"])
+            elif record.kind == LABEL:
+                label = record.message
                 if label.query_id in self.pending:
                     self._close(label)
                 else:
