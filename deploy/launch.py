@@ -72,6 +72,7 @@ class ClusterConfig:
     config: str = ""
     max_restarts: int = 3
     restart_backoff_s: float = 1.0
+    restart_reset_s: float = 300.0   # a role that ran healthy this long has its restarts forgiven
     liveliness_timeout_s: float = 30.0
     start_timeout_s: float = 60.0
     hosts: dict = field(default_factory=dict)
@@ -158,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     cluster, kids = load_cluster(args.cluster, args.run)
     out = Path(args.out) if args.out else Path("runs") / cluster.run
     sup = Supervisor(kids, cluster.run, out / "logs", max_restarts=cluster.max_restarts,
-                     backoff_s=cluster.restart_backoff_s, liveliness_timeout_s=cluster.liveliness_timeout_s)
+                     backoff_s=cluster.restart_backoff_s, liveliness_timeout_s=cluster.liveliness_timeout_s,
+                     restart_reset_s=cluster.restart_reset_s)
     print(f"pbrl launch: run {cluster.run}: " + ", ".join(f"{k.name}@{k.host}" for k in kids), flush=True)
     outcome, summary = run_supervised(sup, lambda: _open_bus(cluster), out / "tensorboard",
                                       cluster.start_timeout_s)

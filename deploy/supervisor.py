@@ -5,7 +5,12 @@ Ctrl-C at the terminal reaches only the supervisor, which then stops the childre
 child that exits uninvited, or whose liveliness token ``status/<role>/<id>`` is gone for longer
 than ``liveliness_timeout_s`` (hung, or cut off from the router), is restarted with exponential
 backoff until it has used ``max_restarts``; a restarted role rejoins the run under a new
-incarnation. A child marked ``final`` (the learner) ends the run when it exits 0.
+incarnation. The count is forgiven once a child has run healthy (alive, and holding its token if
+it announces one) for ``restart_reset_s``, so a role that fails once a day is not stopped for good
+on the fourth day. A child that exits with ``EXIT_STOP_RUN`` is never restarted: it hit a failure a
+restart cannot cure, and the run stops with its reason. A child marked ``final`` (the learner)
+ends the run when it exits 0. A failure that stops the run carries the last lines of the child's
+log.
 
 A child may run on another host: ``prefix`` is the command that runs a command there (``ssh
 user@host``, or ``ip netns exec NS``). The remote process writes its PID to a file, so stopping it
@@ -24,9 +29,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pbrl.process import EXIT_STOP_RUN
+
 log = logging.getLogger("supervisor")
 
 STOP_TIMEOUT_S = 20.0
+LOG_TAIL_LINES = 20
 # lower stops first: what produces data, then what consumes it, the recorder after all of them
 STOP_ORDER = {"actor": 0, "labeler": 0, "learner": 1, "reward-service": 1, "recorder": 2, "router": 3}
 
@@ -48,6 +56,7 @@ class Child:
     restarts: int = 0
     started_at: float = 0.0
     seen_alive: bool = False
+    healthy_since: float | None = None   # alive (and its token seen) without a break since then
     missing_since: float | None = None
     next_start: float | None = None
     state: str = "pending"          # pending, running, restarting, exited, failed, stopped
@@ -89,12 +98,24 @@ def on_host(prefix: list[str], script: str) -> list[str]:
     return [*prefix, "sh", "-c", script]
 
 
+def log_tail(path: Path, lines: int = LOG_TAIL_LINES) -> str:
+    """The last ``lines`` lines of a (possibly long) log file; "" if it cannot be read."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 64 * 1024))   # room for a traceback's long lines
+            data = f.read()
+    except OSError:
+        return ""
+    return "\n".join(data.decode(errors="replace").splitlines()[-lines:])
+
+
 class Supervisor:
     """Call :meth:`start` once, then :meth:`poll` in a loop until :attr:`finished`; then :meth:`stop`."""
 
     def __init__(self, children: list[Child], run: str, log_dir: Path, bus=None,
                  max_restarts: int = 3, backoff_s: float = 1.0, max_backoff_s: float = 30.0,
-                 liveliness_timeout_s: float = 30.0):
+                 liveliness_timeout_s: float = 30.0, restart_reset_s: float = 300.0):
         self.children = children
         self.run = run
         self.log_dir = Path(log_dir)
@@ -103,6 +124,7 @@ class Supervisor:
         self.backoff_s = backoff_s
         self.max_backoff_s = max_backoff_s
         self.liveliness_timeout_s = liveliness_timeout_s
+        self.restart_reset_s = restart_reset_s
         self.finished = False       # the final child exited 0
         self.failed: str = ""       # why the run cannot go on
         self.events: list[str] = []
@@ -121,6 +143,7 @@ class Supervisor:
         out.close()
         child.started_at = time.monotonic()
         child.seen_alive = not child.announces
+        child.healthy_since = child.started_at if child.seen_alive else None
         child.missing_since = None
         child.next_start = None
         child.state = "running"
@@ -145,18 +168,39 @@ class Supervisor:
         log.info("%s", text)
         self.events.append(f"{time.strftime('%H:%M:%S')} {text}")
 
+    def _log_path(self, child: Child) -> Path:
+        return self.log_dir / f"{child.name}.log"
+
+    def _fail(self, child: Child, text: str) -> None:
+        child.state = "failed"
+        self._note(f"{text}; not restarted")
+        tail = log_tail(self._log_path(child))
+        self.failed = f"{text} (log: {self._log_path(child)})"
+        if tail:
+            self.failed += f"\nlast lines of {child.name}'s log:\n{tail}"
+
     def _died(self, child: Child, why: str) -> None:
-        if child.restart and child.restarts < self.max_restarts:
+        child.healthy_since = None
+        if child.exit_codes and child.exit_codes[-1] == EXIT_STOP_RUN:
+            self._fail(child, f"{child.name} {why}: it asked to stop the run, as a restart "
+                              "cannot cure its failure")
+        elif child.restart and child.restarts < self.max_restarts:
             delay = min(self.max_backoff_s, self.backoff_s * 2 ** child.restarts)
             child.restarts += 1
             child.state = "restarting"
             child.next_start = time.monotonic() + delay
             self._note(f"{child.name} {why}; restart {child.restarts}/{self.max_restarts} in {delay:.0f} s")
         else:
-            child.state = "failed"
-            self._note(f"{child.name} {why}; not restarted")
             tries = f" after {child.restarts} restarts" if child.restarts else ""
-            self.failed = f"{child.name} {why}{tries} (log: {self.log_dir / (child.name + '.log')})"
+            self._fail(child, f"{child.name} {why}{tries}")
+
+    def _forgive(self, child: Child, now: float) -> None:
+        """Reset the restart count of a child that has run healthy for ``restart_reset_s``."""
+        if child.restarts and child.healthy_since is not None \
+                and now - child.healthy_since >= self.restart_reset_s:
+            self._note(f"{child.name} ran healthy for {now - child.healthy_since:.0f} s: "
+                       f"its {child.restarts} restart(s) are forgiven")
+            child.restarts = 0
 
     # -- watching
 
@@ -194,20 +238,25 @@ class Supervisor:
                 else:
                     self._died(child, f"exited with status {code}")
                 continue
-            if alive is None or not child.announces:
-                continue
-            if (child.role, child.name) in alive:
-                child.seen_alive = True
-                child.missing_since = None
-            elif child.seen_alive:
-                child.missing_since = child.missing_since or now
-                if now - child.missing_since > self.liveliness_timeout_s:
-                    self._note(f"{child.name} lost its liveliness token for "
-                               f"{now - child.missing_since:.0f} s: killing it")
-                    self._signal(child, signal.SIGKILL)
-                    child.proc.wait(timeout=10)
-                    child.exit_codes.append(child.proc.returncode)
-                    self._died(child, "stopped answering")
+            if alive is not None and child.announces:
+                self._check_token(child, alive, now)
+            self._forgive(child, now)
+
+    def _check_token(self, child: Child, alive: set[tuple[str, str]], now: float) -> None:
+        if (child.role, child.name) in alive:
+            child.seen_alive = True
+            child.missing_since = None
+            child.healthy_since = child.healthy_since or now
+        elif child.seen_alive:
+            child.healthy_since = None
+            child.missing_since = child.missing_since or now
+            if now - child.missing_since > self.liveliness_timeout_s:
+                self._note(f"{child.name} lost its liveliness token for "
+                           f"{now - child.missing_since:.0f} s: killing it")
+                self._signal(child, signal.SIGKILL)
+                child.proc.wait(timeout=10)
+                child.exit_codes.append(child.proc.returncode)
+                self._died(child, "stopped answering")
 
     def wait_alive(self, child: Child, timeout: float) -> bool:
         """Block until ``child`` holds its liveliness token (or exits); True if it does."""
@@ -218,6 +267,7 @@ class Supervisor:
             if self.bus is not None and any(k.endswith(f"/status/{child.role}/{child.name}")
                                             for k in self.bus.members(child.role)):
                 child.seen_alive = True
+                child.healthy_since = child.healthy_since or time.monotonic()
                 return True
             time.sleep(0.2)
         return False

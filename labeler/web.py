@@ -9,12 +9,20 @@ a person does not wait for a render.
 HTTP API (JSON; every /api request carries ``X-Pbrl-Token`` when a token is set):
 
     POST /api/join   {"name": "alice", "key": optional, to resume}  -> {"key", "labeler_id"}
-    GET  /api/next?key=K&wait=S      -> {"query": {...}} or {"waiting": true}; long-polls S seconds
+    GET  /api/next?key=K&wait=S      -> {"query": {...}} or {"waiting": true}; long-polls S seconds;
+                                        "render_error" once when a query for K could not be shown
     GET  /api/clip?key=K&query=Q&side=left|right                     -> the clip's JPEG strip
     POST /api/label  {"key", "query_id", "choice": "left|right|equal|skip"} -> the service's ack
 
 The page itself (``/``, ``/static/...``) holds no data and loads without the token, so that it can
 ask for one. Binding to a non-loopback address without a token generates one (printed at start).
+
+What it refuses: a body without a non-negative ``Content-Length`` of at most 4 KiB; a name that is
+not 1-32 of ``[A-Za-z0-9_-]`` (nothing after it, not even a newline). A connection that stalls
+for SOCKET_TIMEOUT_S is dropped, and past MAX_HANDLERS connections at once the next one gets 503.
+A query whose env id gymnasium has not registered never gets here (QueryDesk.pull refuses it: an
+id like ``module:Env`` would import that module); one that cannot be rendered is declined (SKIP)
+and the annotator's page is told why.
 """
 
 from __future__ import annotations
@@ -49,10 +57,14 @@ STATIC = Path(__file__).with_name("static")
 _STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
                  "/static/page.js": ("page.js", "text/javascript; charset=utf-8"),
                  "/static/page.css": ("page.css", "text/css; charset=utf-8")}
-_NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+_NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")   # fullmatch: "$" would let a trailing newline in
+_CONTENT_LENGTH = re.compile(r"[0-9]+")
+_MAX_BODY = 4096
 _CHOICES = {"left": Choice.LEFT, "right": Choice.RIGHT, "equal": Choice.EQUAL, "skip": Choice.SKIP}
 _LEASE_MARGIN_NS = 5_000_000_000  # a prepared query this close to its lease's end is not shown
 _MAX_WAIT_S = 20.0
+SOCKET_TIMEOUT_S = 10.0   # a client that sends or reads nothing for this long is dropped
+MAX_HANDLERS = 16         # connections handled at once; the next one gets 503
 
 
 def is_loopback(host: str) -> bool:
@@ -85,6 +97,7 @@ class Annotator:
     last_seen: float
     ready: deque = field(default_factory=deque)  # Prepared; ready[0] is on screen
     given: int = 0
+    render_error: str = ""   # why the latest query meant for this page could not be shown; told once
 
 
 class Desk:
@@ -103,8 +116,13 @@ class Desk:
     def start(self) -> None:
         self._supplier.start()
 
+    def close(self) -> None:
+        """Join the threads that call into zenoh before the bus closes (``stop`` is set)."""
+        self._supplier.join(timeout=5.0)
+        self.queries.close()
+
     def join(self, name: str, key: str | None) -> Annotator:
-        if not _NAME.match(name or ""):
+        if not _NAME.fullmatch(name or ""):
             raise ValueError("name must be 1-32 letters, digits, '-' or '_'")
         now = time.monotonic()
         with self.cond:
@@ -202,10 +220,8 @@ class Desk:
                 try:
                     left = renderer.render(query.env_id, query.left)
                     right = renderer.render(query.env_id, query.right)
-                except ValueError as exc:
-                    self.render_errors += 1
-                    log.warning("declining query %s: cannot render it: %s", query.query_id, exc)
-                    self.queries.answer(a.labeler_id, "human", query, Choice.SKIP, 0.0)
+                except Exception as exc:  # one bad query must not end the supplier
+                    self._decline(a, query, exc)
                     continue
                 with self.cond:
                     if a.key in self.annotators:
@@ -216,24 +232,66 @@ class Desk:
         finally:
             renderer.close()
 
+    def _decline(self, a: Annotator, query: PreferenceQuery, exc: Exception) -> None:
+        """Answer SKIP for a query that cannot be rendered, so the service moves it on, and tell
+        the annotator's page why."""
+        self.render_errors += 1
+        log.warning("declining query %s: cannot render it: %s", query.query_id, exc,
+                    exc_info=not isinstance(exc, ValueError))
+        with self.cond:
+            a.render_error = f"query {query.query_id} could not be shown (skipped): {exc}"
+        self.queries.answer(a.labeler_id, "human", query, Choice.SKIP, 0.0)
+
 
 class LabelingServer(ThreadingHTTPServer):
+    """One thread per connection, at most MAX_HANDLERS of them."""
+
     daemon_threads = True
 
     def __init__(self, desk: Desk, host: str, port: int, token: str):
         self.desk = desk
         self.token = token
         self.loopback = is_loopback(host)
+        self._handlers = threading.BoundedSemaphore(MAX_HANDLERS)
         super().__init__((host, port), Handler)
 
     @property
     def port(self) -> int:
         return self.server_address[1]
 
+    def process_request(self, request, client_address):
+        if not self._handlers.acquire(blocking=False):
+            self._refuse_busy(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._handlers.release()
+            raise
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._handlers.release()
+
+    def _refuse_busy(self, request) -> None:
+        body = json.dumps({"error": f"the labeler is serving {MAX_HANDLERS} connections: "
+                                    "try again in a moment"}).encode()
+        head = (f"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {len(body)}\r\nRetry-After: 1\r\nConnection: close\r\n\r\n")
+        try:
+            request.settimeout(1.0)
+            request.sendall(head.encode() + body)
+        except OSError:
+            pass
+        self.shutdown_request(request)
+
 
 class Handler(BaseHTTPRequestHandler):
     server: LabelingServer
     protocol_version = "HTTP/1.1"
+    timeout = SOCKET_TIMEOUT_S   # on every read and write of the connection
 
     def log_message(self, fmt, *args):  # requests at debug level; never the token
         log.debug("%s %s", self.address_string(), fmt % args)
@@ -255,7 +313,9 @@ class Handler(BaseHTTPRequestHandler):
         self._send(status, json.dumps(obj).encode(), "application/json")
 
     def _error(self, status: int, text: str) -> None:
-        self._json(status, {"error": text})
+        # a refused request's body may be unread: what follows it on the connection is no request
+        self._send(status, json.dumps({"error": text}).encode(), "application/json",
+                   {"Connection": "close"})
 
     def _allowed(self, api: bool) -> bool:
         """Host check against DNS rebinding on loopback; the token on every API request."""
@@ -278,11 +338,17 @@ class Handler(BaseHTTPRequestHandler):
         if not (self.headers.get("Content-Type") or "").startswith("application/json"):
             self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send JSON (Content-Type: application/json)")
             return None
+        length = (self.headers.get("Content-Length") or "").strip()
+        if not _CONTENT_LENGTH.fullmatch(length):
+            self._error(HTTPStatus.BAD_REQUEST, f"Content-Length {length!r} refused: send the "
+                        "body's size in bytes, a non-negative number (no chunked bodies)")
+            return None
+        if len(length) > len(str(_MAX_BODY)) or int(length) > _MAX_BODY:
+            self._error(HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
+                        f"request body of {length} bytes refused: at most {_MAX_BODY}")
+            return None
         try:
-            length = int(self.headers.get("Content-Length") or 0)
-            if length > 4096:
-                raise ValueError("too long")
-            data = json.loads(self.rfile.read(length) or b"{}")
+            data = json.loads(self.rfile.read(int(length)) or b"{}")
             if not isinstance(data, dict):
                 raise ValueError("not an object")
             return data
@@ -312,12 +378,16 @@ class Handler(BaseHTTPRequestHandler):
         desk = self.server.desk
         try:
             if url.path == "/api/status":
-                self._json(HTTPStatus.OK, {"labeler": desk.base_id, "prefetch": desk.cfg.prefetch})
+                self._json(HTTPStatus.OK, {"labeler": desk.base_id, "prefetch": desk.cfg.prefetch,
+                                           "render_errors": desk.render_errors})
             elif url.path == "/api/next":
                 a = desk.annotator(params.get("key", ""))
                 wait = min(max(float(params.get("wait", 0)), 0.0), _MAX_WAIT_S)
                 item = desk.current(a, wait)
                 out = {"progress": desk.progress(a)}
+                with desk.cond:
+                    if a.render_error:
+                        out["render_error"], a.render_error = a.render_error, ""
                 if item is None:
                     out["waiting"] = True
                 else:
@@ -409,3 +479,4 @@ def serve(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal) -> No
             desk.cond.notify_all()
         server.shutdown()
         server.server_close()
+        desk.close()

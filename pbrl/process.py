@@ -23,6 +23,10 @@ from pbrl.config import add_bus_arguments, from_dict, load_yaml, merge, parse_ov
 
 C = TypeVar("C")
 
+# A role that exits with this status hit a failure that a restart cannot cure (the disk is full,
+# its state needs a repair): the supervisor does not restart it and stops the run with its reason.
+EXIT_STOP_RUN = 3
+
 
 def role_parser(role: str, description: str | None, default_id: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=f"pbrl {role}", description=description,

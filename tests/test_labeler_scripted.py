@@ -90,6 +90,8 @@ def test_mixed_labelers_are_accepted_and_recorded_with_their_source(procs, route
     with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
         wait_member(bus, "recorder")
         acks = bus.subscribe(bus.topics.key("acks/*"), S.LabelAck)
+        # the server answers no pull until both labelers are pulling at once, so the one that
+        # starts first cannot take every query before the other has asked for one
         server = start_server(procs, router, run_id, n, "--wait-for-labelers", "2")
         # a threshold near the median segment return, so that the skip teacher declines some
         returns = [S.unpack(seg.env_reward).sum() for q in make_queries(ENV, n, HORIZON, seed=0)
@@ -101,6 +103,7 @@ def test_mixed_labelers_are_accepted_and_recorded_with_their_source(procs, route
             procs.pbrl("labeler", "--run", run_id, "--connect", router, "--teacher", "skip",
                        "--set", f"skip_threshold={threshold}", name="skip"),
         ]
+        wait_output(procs, server, "open: labeler-skip, oracle-a pulling", 60)
         wait_output(procs, server, "all answered", 60)
         got_acks = collect(acks, n, 10)
         for p in labelers:

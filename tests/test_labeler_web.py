@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import socket
 import time
 import urllib.error
 import urllib.request
@@ -17,6 +18,7 @@ from pbrl.bus import Bus
 from pbrl.config import BusConfig
 
 from conftest import free_port, wait_for_port
+from labeler.web import MAX_HANDLERS, SOCKET_TIMEOUT_S
 from test_labeler_scripted import start_server, wait_output
 
 CHROMIUM = "/usr/bin/chromium"
@@ -51,6 +53,80 @@ def request(port: int, path: str, token: str | None = None, body: dict | None = 
         return exc.code, exc.read()
 
 
+def exchange(port: int, data: bytes) -> bytes:
+    """Send raw bytes, return everything the page answers until it closes the connection."""
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as conn:
+        conn.sendall(data)
+        out = b""
+        while chunk := conn.recv(65536):
+            out += chunk
+    return out
+
+
+def post_head(length: str | None) -> bytes:
+    head = "POST /api/join HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+    if length is not None:
+        head += f"Content-Length: {length}\r\n"
+    return (head + "\r\n").encode()
+
+
+@pytest.mark.timeout(60)
+def test_malformed_bodies_and_names_are_refused_and_the_page_goes_on(procs, router, run_id):
+    _, port = start_page(procs, router, run_id, "--port", "0")
+    for length in ("-1", "-4096", None, "12abc", " "):
+        answer = exchange(port, post_head(length) + b'{"name": "mallory"}')
+        assert answer.startswith(b"HTTP/1.1 400 "), (length, answer)
+        assert b"non-negative number" in answer, answer
+    answer = exchange(port, post_head("5000") + b"{" + b" " * 4998 + b"}")
+    assert answer.startswith(b"HTTP/1.1 413 ") and b"at most 4096" in answer, answer
+
+    for name in ("alice\n", "alice\r\n", "\nalice", "a" * 33):
+        status, body = request(port, "/api/join", body={"name": name})
+        assert status == 400 and b"name must be 1-32 letters" in body, (name, body)
+    status, body = request(port, "/api/join", body={"name": "alice"})
+    assert status == 200 and json.loads(body)["labeler_id"] == "web.alice"
+    assert request(port, "/api/status")[0] == 200
+
+
+@pytest.mark.timeout(90)
+def test_a_stalled_client_is_dropped_and_does_not_hold_up_others(procs, router, run_id):
+    _, port = start_page(procs, router, run_id, "--port", "0")
+    slow = socket.create_connection(("127.0.0.1", port), timeout=3 * SOCKET_TIMEOUT_S)
+    try:
+        slow.sendall(post_head("40") + b'{"name": ')   # half of the body, then nothing
+        stalled_at = time.monotonic()
+        for _ in range(5):
+            began = time.monotonic()
+            assert request(port, "/api/status")[0] == 200
+            assert time.monotonic() - began < 2
+        assert slow.recv(1024) == b"", "the stalled connection got an answer instead of being closed"
+        held = time.monotonic() - stalled_at
+        assert SOCKET_TIMEOUT_S - 1 <= held <= SOCKET_TIMEOUT_S + 5, held
+    finally:
+        slow.close()
+    assert request(port, "/api/status")[0] == 200
+
+
+@pytest.mark.timeout(60)
+def test_connections_beyond_the_limit_get_503_until_one_frees(procs, router, run_id):
+    _, port = start_page(procs, router, run_id, "--port", "0")
+    held = []
+    try:
+        for _ in range(MAX_HANDLERS):
+            conn = socket.create_connection(("127.0.0.1", port), timeout=10)
+            conn.sendall(b"GET /api/sta")   # a handler thread waits for the rest of the line
+            held.append(conn)
+        status, body = request(port, "/api/status")
+        assert status == 503 and b"try again" in body, body
+    finally:
+        for conn in held:
+            conn.close()
+    deadline = time.monotonic() + 5
+    while request(port, "/api/status")[0] != 200:
+        assert time.monotonic() < deadline, "the page did not serve again once the connections closed"
+        time.sleep(0.1)
+
+
 @pytest.mark.timeout(60)
 def test_non_loopback_bind_refuses_requests_without_the_token(procs, router, run_id):
     port = free_port()
@@ -80,6 +156,37 @@ def test_loopback_bind_refuses_other_host_names(procs, router, run_id):
     assert request(port, "/api/status", host=f"evil.example:{port}")[0] == 403
     status, body = request(port, "/api/label", body={"key": "nobody", "query_id": "q", "choice": "up"})
     assert status == 404 and b"join again" in body
+
+
+@pytest.mark.timeout(120)
+def test_queries_that_cannot_be_shown_are_refused_and_the_page_goes_on(procs, router, run_id):
+    """An env id that would import a module (``module:Env``) is refused as it arrives, never
+    made; a registered env the page cannot render is declined and the annotator's page says
+    why; the next query is shown and labeled."""
+    server = start_server(procs, router, run_id, 4, "--claim-env-id", "not.a.module:Env",
+                          "--claim-env-id", "CartPole-v1")
+    labeler, port = start_page(procs, router, run_id, "--port", "0")
+    status, body = request(port, "/api/join", body={"name": "alice"})
+    key = json.loads(body)["key"]
+    errors, shown = [], None
+    deadline = time.monotonic() + 60
+    while shown is None:
+        assert time.monotonic() < deadline, errors
+        status, body = request(port, f"/api/next?key={key}&wait=5")
+        assert status == 200, body
+        reply = json.loads(body)
+        errors += [reply["render_error"]] if "render_error" in reply else []
+        shown = reply.get("query")
+    assert shown["query_id"] == "q-0002", shown
+    assert "'not.a.module:Env' is not a registered gymnasium" in procs.output(labeler)
+    assert len(errors) == 1 and errors[0].startswith("query q-0001 could not be shown (skipped)")
+    assert "'CartPole-v1' is not a MuJoCo env" in errors[0], errors
+    assert json.loads(request(port, "/api/status")[1])["render_errors"] == 1
+    wait_output(procs, server, "label q-0001 by web.alice (human) SKIP", 10)
+    assert "label q-0000" not in procs.output(server)
+
+    status, body = request(port, "/api/label", body={"key": key, "query_id": "q-0002", "choice": "left"})
+    assert status == 200 and json.loads(body)["accepted"] is True, body
 
 
 @pytest.fixture

@@ -30,7 +30,11 @@ async function api(path, body) {
     headers["Content-Type"] = "application/json";
     init.body = JSON.stringify(body);
   }
-  const response = await fetch(path, init);
+  let response = await fetch(path, init);
+  for (let busyTries = 0; response.status === 503 && busyTries < 10; busyTries++) {
+    await new Promise((done) => setTimeout(done, 1000));  // the labeler is at its limit of connections
+    response = await fetch(path, init);
+  }
   if (response.status === 401 || response.status === 403) {
     store.removeItem("pbrl.token");
     showJoin("This labeler needs its token.", true);
@@ -87,8 +91,9 @@ async function nextQuery() {
       continue;
     }
     setProgress(r.progress);
+    if (r.render_error) { $("status").textContent = r.render_error; transientStatus = false; }
     if (r.query) { await show(r.query); return; }
-    note("Waiting for the next query…");
+    if (!r.render_error) note("Waiting for the next query…");
   }
 }
 

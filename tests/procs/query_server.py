@@ -6,13 +6,16 @@ sim_time recorded from ``env.unwrapped.data``) and then, exactly as the reward s
 - serves ``queries/next?labeler=ID&lease_s=S``: replies with one pending PreferenceQuery leased to
   ID until ``lease_expires_ns``, or with nothing when none is pending; a query is never leased to
   two labelers at once, and an unanswered lease expires back into the queue;
-- with ``--wait-for-labelers N``, serves nothing until N labeler liveliness tokens are live (so
-  that a test's labelers compete for the queries from the first one);
+- with ``--wait-for-labelers N``, holds each labeler's pull (its latest, for up to HOLD_S) until
+  N distinct labelers are pulling at once, then answers all of them together: a test's labelers
+  each get a query from the first one, however far apart they started (a liveliness token is no
+  proof that a labeler is pulling yet);
 - answers every Label on ``labels/<id>`` with a LabelAck on ``acks/<id>``: accepted once per query
   id (SKIP is accepted as a decline: the query is dropped, not counted as a label), refused with
   the reason for an unknown, already answered, unleased or expired query.
 
-Prints ``ready`` once serving, one ``label ...`` line per Label and ``all answered`` when no
+With ``--claim-env-id ID`` (repeatable) the first queries claim these env ids, one each (what a
+broken or hostile service might send). Prints ``ready`` once serving, one ``label ...`` line per Label and ``all answered`` when no
 query is left.
 """
 
@@ -32,6 +35,8 @@ import numpy as np
 from pbrl import schema as S
 from pbrl.bus import Bus, BusClosed
 from pbrl.config import add_bus_arguments, bus_config_from_args
+
+HOLD_S = 2.0   # a held pull is let go (answered with nothing) well before the labeler gives up on it
 
 
 def rollout(env_id: str, steps: int, seed: int) -> dict[str, np.ndarray]:
@@ -97,13 +102,17 @@ def main() -> int:
     parser.add_argument("--budget", type=int, default=0, help="reported as budget_total")
     parser.add_argument("--max-lease", type=float, default=3600.0, help="cap on a lease, s")
     parser.add_argument("--wait-for-labelers", type=int, default=0,
-                        help="serve no query until this many labeler processes are live")
+                        help="serve no query until this many labelers are pulling at once")
+    parser.add_argument("--claim-env-id", action="append", default=[],
+                        help="the env id the next of the first queries claims, repeatable")
     args = parser.parse_args()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
     queries = {q.query_id: q for q in make_queries(args.env, args.queries, args.horizon, args.seed)}
     order = list(queries)
+    for qid, env_id in zip(order, args.claim_env_id):
+        queries[qid].env_id = env_id
     leases: dict[str, Lease] = {}
     answered: dict[str, S.Label] = {}
     stored = 0
@@ -113,36 +122,53 @@ def main() -> int:
         acks: dict[str, object] = {}
         print("ready", flush=True)
         opened = args.wait_for_labelers == 0
-        last_check = 0.0
+        held: dict[str, tuple[object, float]] = {}   # labeler -> (its pull, when it came), until opened
 
         def pending() -> list[str]:
-            if not opened:
-                return []
             now = time.time_ns()
             return [qid for qid in order if qid not in answered
                     and (qid not in leases or leases[qid].expires_ns <= now)]
 
+        def lease_next(request) -> None:
+            params = parse_parameters(str(request.parameters))
+            labeler = params.get("labeler", "")
+            lease_s = min(float(params.get("lease_s", 30)), args.max_lease)
+            waiting = pending()
+            if labeler and waiting:
+                qid = waiting[0]
+                leases[qid] = Lease(labeler, time.time_ns() + int(lease_s * 1e9))
+                reply = S.PreferenceQuery()
+                reply.CopyFrom(queries[qid])
+                reply.lease_expires_ns = leases[qid].expires_ns
+                bus.reply(request, reply)
+            request.drop()
+
+        def hold(request) -> None:
+            labeler = parse_parameters(str(request.parameters)).get("labeler", "")
+            if labeler in held:
+                held.pop(labeler)[0].drop()
+            held[labeler] = (request, time.monotonic())
+
         try:
             while not stop.is_set():
                 idle = True
-                if not opened and time.monotonic() - last_check > 0.1:
-                    last_check = time.monotonic()
-                    opened = len(bus.members("labeler")) >= args.wait_for_labelers
+                for labeler, (request, since) in list(held.items()):
+                    if time.monotonic() - since > HOLD_S:
+                        del held[labeler]
+                        request.drop()
                 request = server.get(timeout=0)
                 if request is not None:
                     idle = False
-                    params = parse_parameters(str(request.parameters))
-                    labeler = params.get("labeler", "")
-                    lease_s = min(float(params.get("lease_s", 30)), args.max_lease)
-                    waiting = pending()
-                    if labeler and waiting:
-                        qid = waiting[0]
-                        leases[qid] = Lease(labeler, time.time_ns() + int(lease_s * 1e9))
-                        reply = S.PreferenceQuery()
-                        reply.CopyFrom(queries[qid])
-                        reply.lease_expires_ns = leases[qid].expires_ns
-                        bus.reply(request, reply)
-                    request.drop()
+                    if opened:
+                        lease_next(request)
+                    else:
+                        hold(request)
+                        if len(held) >= args.wait_for_labelers:
+                            opened = True
+                            print(f"open: {', '.join(sorted(held))} pulling", flush=True)
+                            for request, _ in held.values():
+                                lease_next(request)
+                            held.clear()
                 got = labels.get(timeout=0)
                 if got is not None:
                     idle = False
