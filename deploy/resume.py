@@ -47,7 +47,7 @@ def seed_reward_state(log_path: str, state_dir: Path, env_steps: int) -> int:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="pbrl resume", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", help="the MCAP log of the run to continue")
+    p.add_argument("file", help="the run folder (or its log file) of the run to continue")
     p.add_argument("--run", help="the new run's id (default <old run>-resumed)")
     p.add_argument("--runs-dir", help="where the new run folder goes (default: the old run's)")
     p.add_argument("--steps", type=int, help="train this many more env steps (default: up to the old total)")

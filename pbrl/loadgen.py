@@ -16,7 +16,7 @@ import zlib
 
 import numpy as np
 
-from pbrl.bus import Bus
+from pbrl.bus import CACHE_CHUNKS, Bus
 from pbrl.config import add_bus_arguments, bus_config_from_args
 from pbrl.schema import TrajectoryChunk, pack
 
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"no {args.wait_for} came up within 30 s", file=sys.stderr)
                     return 1
                 time.sleep(0.05)
-        pub = bus.publisher(bus.topics.traj(args.id))
+        pub = bus.publisher(bus.topics.traj(args.id), cache=CACHE_CHUNKS)
         sent_bytes = 0
         start = time.perf_counter()
         for i in range(args.count):

@@ -1,20 +1,28 @@
 """Reading a run's MCAP log: decoded messages by topic and time, a summary, and recovery.
 
-    with LogReader("run.mcap") as log:
+    with LogReader("runs/RUN") as log:          # a run folder, or a log file
         for m in log.messages(topics=["labels/*"], start_ns=t0, end_ns=t1):
             print(m.topic, m.log_time_ns, m.msg.choice)
         print(format_info(log.summary()))
 
-A file whose writer was killed has no footer and no index; :class:`LogReader` refuses it with a
-:class:`LogError` that says to run ``pbrl log recover``, which rewrites every complete message
-into a valid, indexed file (:func:`recover`).
+A run's log is one or more segments: ``log.mcap``, then ``log.1.mcap``, ``log.2.mcap``, ... one
+per recorder incarnation (a restarted recorder never writes into an earlier segment). A reader
+reads them as one log in log-time order; a message that two segments hold (a publisher's cache
+sent it again to a restarted recorder) is read once.
+
+A segment whose writer was killed has no footer and no index; :class:`LogReader` refuses it with a
+:class:`LogError` that says to run ``pbrl log recover RUN_DIR``, which rewrites every complete
+message into a valid, indexed segment (:func:`recover_segments`), keeping the original bytes as
+``<segment>.unfinished``.
 """
 
 from __future__ import annotations
 
+import heapq
 import io
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -28,11 +36,14 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from pbrl.recorder import CHUNK_SIZE, UNDECODABLE_SUFFIX
 from pbrl.schema import SCHEMAS, MessageError, decode
 from pbrl.topics import ROOT, match
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+CHUNK_SIZE = 256 * 1024
+UNDECODABLE_SUFFIX = "#undecodable"  # '#' cannot occur in a zenoh key: no clash with a topic
+RUN_LOG = "log.mcap"                 # a run folder's log (its first segment)
+UNFINISHED_SUFFIX = ".unfinished"    # a recovered segment's original bytes
 
 
 class LogError(RuntimeError):
@@ -67,6 +78,8 @@ class LogSummary:
     chunk_count: int
     topics: list[TopicInfo]
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    segments: list[str] = field(default_factory=list)
+    segment_runs: list[dict[str, str]] = field(default_factory=list)
 
     @property
     def config(self) -> dict | None:
@@ -84,35 +97,120 @@ def is_finished(path: str | Path) -> bool:
         return f.read() == MCAP_MAGIC
 
 
-class LogReader:
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        if not self.path.exists():
-            raise LogError(f"{self.path}: no such file")
-        self._file = open(self.path, "rb")
+# -- segments
+
+
+def first_segment(path: str | Path) -> Path:
+    """The first segment of the log at ``path``: a run folder's log.mcap, a log file, or the
+    first segment of the log that a later segment (``log.2.mcap``) belongs to."""
+    path = Path(path)
+    if path.is_dir():
+        return path / RUN_LOG
+    later = re.fullmatch(r"(.+)\.\d+(\.[^.]+)", path.name)
+    if later:
+        first = path.with_name(later[1] + later[2])
+        if first.exists() or _unfinished(first).exists():
+            return first
+    return path
+
+
+def segment_path(first: Path, index: int) -> Path:
+    """Segment ``index`` of the log whose first segment is ``first``: log.mcap, log.1.mcap, ..."""
+    return first if index == 0 else first.with_name(f"{first.stem}.{index}{first.suffix}")
+
+
+def segment_indices(first: Path) -> list[int]:
+    """The indices of the log's segments on disk, finished or not (a segment of which only the
+    ``.unfinished`` original is left counts too)."""
+    if not first.parent.is_dir():
+        return []
+    name = re.compile(rf"{re.escape(first.stem)}(?:\.(\d+))?{re.escape(first.suffix)}"
+                      rf"(?:{re.escape(UNFINISHED_SUFFIX)})?")
+    found = {int(m[1] or 0) for m in map(name.fullmatch, os.listdir(first.parent)) if m}
+    return sorted(found)
+
+
+def segments(path: str | Path) -> list[Path]:
+    first = first_segment(path)
+    return [segment_path(first, i) for i in segment_indices(first)]
+
+
+def next_segment(path: str | Path) -> tuple[int, Path]:
+    """The index and path of the segment a new recorder of the log at ``path`` writes."""
+    first = first_segment(path)
+    indices = segment_indices(first)
+    index = indices[-1] + 1 if indices else 0
+    return index, segment_path(first, index)
+
+
+def _unfinished(segment: Path) -> Path:
+    return segment.with_name(segment.name + UNFINISHED_SUFFIX)
+
+
+def _recover_command(segment: Path) -> str:
+    first = first_segment(segment)
+    return f"pbrl log recover {first.parent if first.name == RUN_LOG else first}"
+
+
+# -- reading
+
+
+class _Segment:
+    """One finished, indexed MCAP file of a log."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        if not path.exists():
+            raise LogError(f"{path} is unfinished: its recovery was interrupted. Run "
+                           f"`{_recover_command(path)}` to finish it")
+        self.file = open(path, "rb")
         try:
-            if self._file.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-                raise LogError(f"{self.path} is not an MCAP file")
-            if not is_finished(self.path):
+            if self.file.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                raise LogError(f"{path} is not an MCAP file")
+            if not is_finished(path):
                 raise LogError(
-                    f"{self.path} is unfinished (its writer was killed before writing the index). "
-                    f"Run `pbrl log recover {self.path} -o FIXED.mcap` to rescue every complete "
-                    "message, then read FIXED.mcap"
+                    f"{path} is unfinished (its writer was killed before writing the index). "
+                    f"Run `{_recover_command(path)}` to rescue every complete message (the "
+                    f"original bytes are kept as {_unfinished(path).name})"
                 )
-            self._file.seek(0)
-            self._reader = SeekingReader(self._file)
+            self.file.seek(0)
+            self.reader = SeekingReader(self.file)
             try:
-                self._summary = self._reader.get_summary()
+                self.summary = self.reader.get_summary()
             except McapError as exc:
-                raise LogError(f"{self.path}: damaged index ({exc}); try `pbrl log recover`") from None
-            if self._summary is None:
-                raise LogError(f"{self.path} has no summary section; run `pbrl log recover`")
+                raise LogError(f"{path}: damaged index ({exc}); try `pbrl log recover`") from None
+            if self.summary is None:
+                raise LogError(f"{path} has no summary section; run `pbrl log recover`")
+            self.metadata = {m.name: dict(m.metadata) for m in self.reader.iter_metadata()}
         except BaseException:
-            self._file.close()
+            self.file.close()
             raise
 
+
+class LogReader:
+    """A run's log, all its segments read as one: ``path`` is the run folder or any segment."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        paths = segments(self.path)
+        if not paths:
+            raise LogError(f"{self.path}: no such file" if not self.path.is_dir()
+                           else f"{self.path}: no {RUN_LOG} in this folder")
+        self._segments: list[_Segment] = []
+        try:
+            for segment in paths:
+                self._segments.append(_Segment(segment))
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def segments(self) -> list[Path]:
+        return [s.path for s in self._segments]
+
     def close(self) -> None:
-        self._file.close()
+        for segment in self._segments:
+            segment.file.close()
 
     def __enter__(self) -> "LogReader":
         return self
@@ -122,17 +220,18 @@ class LogReader:
 
     @property
     def run_id(self) -> str:
-        run = self._metadata().get("pbrl.run", {}).get("run_id")
-        if run:
-            return run
-        for channel in self._summary.channels.values():
-            parts = channel.topic.split("/")
+        for segment in self._segments:
+            run = segment.metadata.get("pbrl.run", {}).get("run_id")
+            if run:
+                return run
+        for topic in self.topics():
+            parts = topic.split("/")
             if len(parts) > 2 and parts[0] == ROOT:
                 return parts[1]
         return ""
 
     def topics(self) -> list[str]:
-        return sorted({c.topic for c in self._summary.channels.values()})
+        return sorted({c.topic for s in self._segments for c in s.summary.channels.values()})
 
     def _resolve(self, patterns: Iterable[str] | str | None) -> list[str] | None:
         """Topic patterns, absolute or relative to the run (``traj/*``), -> channel topics.
@@ -157,13 +256,27 @@ class LogReader:
         self, topics: Iterable[str] | str | None = None, start_ns: int | None = None,
         end_ns: int | None = None, decode_messages: bool = True,
     ) -> Iterator[LoggedMessage]:
-        """Messages in log-time order, on the given topics, with start_ns <= log time < end_ns."""
+        """Messages in log-time order, on the given topics, with start_ns <= log time < end_ns.
+
+        A message two segments hold is yielded once, from the earlier one. The recorder writes a
+        message's header stamp and seq as the record's publish time and sequence, so
+        (topic, publish time, sequence) names a message: the same source, incarnation and seq."""
         wanted = self._resolve(topics)
         if wanted is not None and not wanted:
             return
-        for schema, channel, record in self._reader.iter_messages(
-            topics=wanted, starting_at=start_ns, ending_before=end_ns, log_time_order=True
-        ):
+        streams = [
+            segment.reader.iter_messages(topics=wanted, starting_at=start_ns,
+                                         ending_before=end_ns, log_time_order=True)
+            for segment in self._segments
+        ]
+        merged = heapq.merge(*streams, key=lambda item: item[2].log_time)
+        seen: set[tuple[str, int, int]] | None = set() if len(streams) > 1 else None
+        for schema, channel, record in merged:
+            if seen is not None and schema is not None:
+                key = (channel.topic, record.publish_time, record.sequence)
+                if key in seen:
+                    continue
+                seen.add(key)
             yield self._logged(schema, channel, record, decode_messages)
 
     def _logged(self, schema: Schema | None, channel: Channel, record: McapMessage,
@@ -179,46 +292,60 @@ class LogReader:
             channel.topic, record.log_time, record.publish_time, name, record.data, msg
         )
 
-    def _metadata(self) -> dict[str, dict[str, str]]:
-        return {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
-
     def summary(self) -> LogSummary:
-        s = self._summary
-        stats = s.statistics
-        counts = stats.channel_message_counts if stats else {}
+        """The segments' statistics added up (``message_count``: messages stored, a message two
+        segments hold counted twice), their topics, and the metadata of the first segment that has
+        each record; ``segment_runs`` holds every segment's ``pbrl.run`` record."""
         topics: dict[str, TopicInfo] = {}
-        for cid, channel in s.channels.items():
-            schema = s.schemas.get(channel.schema_id)
-            info = topics.setdefault(
-                channel.topic, TopicInfo(channel.topic, schema.name if schema else "", 0)
-            )
-            info.count += counts.get(cid, 0)
+        metadata: dict[str, dict[str, str]] = {}
+        message_count = chunk_count = 0
+        starts, ends = [], []
+        for segment in self._segments:
+            s = segment.summary
+            stats = s.statistics
+            counts = stats.channel_message_counts if stats else {}
+            for cid, channel in s.channels.items():
+                schema = s.schemas.get(channel.schema_id)
+                info = topics.setdefault(
+                    channel.topic, TopicInfo(channel.topic, schema.name if schema else "", 0)
+                )
+                info.count += counts.get(cid, 0)
+            if stats and stats.message_count:
+                message_count += stats.message_count
+                starts.append(stats.message_start_time)
+                ends.append(stats.message_end_time)
+            chunk_count += stats.chunk_count if stats else len(s.chunk_indexes)
+            for name, values in segment.metadata.items():
+                metadata.setdefault(name, values)
         return LogSummary(
             path=str(self.path),
-            size_bytes=os.path.getsize(self.path),
+            size_bytes=sum(os.path.getsize(s.path) for s in self._segments),
             run_id=self.run_id,
-            message_count=stats.message_count if stats else 0,
-            start_ns=stats.message_start_time if stats else 0,
-            end_ns=stats.message_end_time if stats else 0,
-            chunk_count=stats.chunk_count if stats else len(s.chunk_indexes),
+            message_count=message_count,
+            start_ns=min(starts, default=0),
+            end_ns=max(ends, default=0),
+            chunk_count=chunk_count,
             topics=sorted(topics.values(), key=lambda t: t.topic),
-            metadata=self._metadata(),
+            metadata=metadata,
+            segments=[str(s.path) for s in self._segments],
+            segment_runs=[s.metadata.get("pbrl.run", {}) for s in self._segments],
         )
 
 
-def _stamp(ns: int) -> str:
+def iso_time(ns: int) -> str:
     return datetime.fromtimestamp(ns / 1e9, timezone.utc).isoformat(timespec="milliseconds")
 
 
 def format_info(s: LogSummary) -> str:
     lines = [
         f"file:      {s.path} ({s.size_bytes / 1e6:.2f} MB, {s.chunk_count} chunks)",
+        *(f"segment:   {path}" for path in s.segments if len(s.segments) > 1),
         f"run:       {s.run_id}",
         f"messages:  {s.message_count}",
     ]
     if s.message_count:
         lines.append(
-            f"time span: {_stamp(s.start_ns)} .. {_stamp(s.end_ns)} "
+            f"time span: {iso_time(s.start_ns)} .. {iso_time(s.end_ns)} "
             f"({(s.end_ns - s.start_ns) / 1e9:.3f} s)"
         )
     lines.append("topics:")
@@ -259,7 +386,8 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
     with open(src, "rb") as f_in, open(dst, "wb") as f_out:
-        if f_in.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        head = f_in.read(len(MCAP_MAGIC))
+        if head != MCAP_MAGIC and not MCAP_MAGIC.startswith(head):  # killed within the magic
             raise LogError(f"{src} is not an MCAP file")
         f_in.seek(0)
         writer = Writer(f_out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
@@ -292,6 +420,31 @@ def recover(src: str | Path, dst: str | Path) -> RecoverReport:
             writer.start(profile="", library="pbrl log recover")
         writer.finish()
     return RecoverReport(messages, chunks, metadata, stopped_by)
+
+
+def recover_segments(path: str | Path) -> list[tuple[Path, RecoverReport]]:
+    """Make every unfinished segment of the log at ``path`` (a run folder or a segment) readable:
+    its complete messages are rewritten into a valid segment of the same name, and the original
+    bytes are kept beside it as ``<segment>.unfinished``. Returns what each recovery found."""
+    done = []
+    for segment in segments(path):
+        original = _unfinished(segment)
+        if not segment.exists():  # an earlier recovery stopped before renaming its result
+            source = original
+        elif is_finished(segment):
+            continue
+        elif original.exists():
+            raise LogError(f"{segment} is unfinished and {original} exists too: keep the one to "
+                           "recover and move the other away")
+        else:
+            source = segment
+        rewritten = segment.with_name(segment.name + ".recovering")
+        report = recover(source, rewritten)
+        if source == segment:
+            os.rename(segment, original)
+        os.rename(rewritten, segment)
+        done.append((segment, report))
+    return done
 
 
 def _copy(writer: Writer, record, schema_ids, channel_ids) -> int:

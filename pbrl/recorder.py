@@ -1,17 +1,31 @@
-"""The recorder: writes every message of a run to one MCAP file.
+"""The recorder: writes every message of a run to its MCAP log.
 
-``pbrl record --run RUN --out FILE`` subscribes to ``pbrl/<RUN>/**`` through a blocking FIFO (a
-slow disk pushes back on the publishers instead of losing messages), registers one protobuf
-schema per message type and one channel per key, and writes zstd chunks of about 256 KiB.
-Finished chunks go straight to the file descriptor, and an open chunk is closed after
+``pbrl record --run RUN --out DIR/log.mcap`` subscribes to ``pbrl/<RUN>/**`` through a blocking
+FIFO (a slow disk pushes back on the publishers instead of losing messages), registers one
+protobuf schema per message type and one channel per key, and writes zstd chunks of about
+256 KiB. Finished chunks go straight to the file descriptor, and an open chunk is closed after
 ``flush_interval_s``, so a killed recorder loses at most the chunk it had open.
 
-A gap or a duplicate in a source's sequence numbers is counted and logged; a payload that does not
-decode is still written, raw, on a channel of its own (``<key>#undecodable``), and counted.
+The log is never truncated: each recorder writes a new segment (``log.mcap``, then ``log.1.mcap``,
+...; :mod:`pbrl.logfile` reads them as one). A restarted recorder first makes the earlier
+segments readable (``pbrl log recover``), then subscribes with zenoh.ext's history: the
+publishers' caches (``Bus.publisher(cache=...)``) send it what was published while no recorder
+ran, and what an earlier segment already holds is not written again.
+
+A gap or a duplicate in a source's sequence numbers is counted and logged (across a restart too:
+the count starts from the earlier segments' last seqs), gaps per source also in the recorder's
+metrics (``gaps/<source>`` on metrics/recorder), with ``missed``: what zenoh found missing and no
+cache could send any more. A payload that does not decode is still written, raw, on a channel of
+its own (``<key>#undecodable``), and counted.
+
+A full disk: a reserve file kept beside the log is deleted so that the open chunk and the index
+still fit, the segment is finished, the recorder reports FAILED with where the log ends and exits
+with EXIT_STOP_RUN (the run cannot go on unrecorded).
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -23,20 +37,32 @@ from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
+import zenoh
+import zenoh.ext
 from google.protobuf.message import Message
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus import Bus, BusClosed, Inbox
 from pbrl.config import BusConfig
+from pbrl.logfile import (
+    CHUNK_SIZE, UNDECODABLE_SUFFIX, LogReader, first_segment, iso_time, next_segment,
+    recover_segments, segments,
+)
+from pbrl.process import EXIT_STOP_RUN
 from pbrl.schema import Header, MessageError, Metrics, ProcessStatus, decode, decode_any
 from pbrl.topics import schema_for
+from pbrl.validate import ThrottledLog, source_name, topic_kind
 
 log = logging.getLogger(__name__)
+_throttled = ThrottledLog(log)
+MAX_GAP_SOURCES = 256
 
-CHUNK_SIZE = 256 * 1024
-UNDECODABLE_SUFFIX = "#undecodable"  # '#' cannot occur in a zenoh key: no clash with a topic
 PROFILE = "pbrl"
+# room kept on the log's disk for finishing the segment when the disk fills: the open chunk (a
+# message bigger than a chunk is written alone) and the index
+DISK_RESERVE_BYTES = 8 << 20
+_DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 _RECORD_OVERHEAD = 9  # opcode and length of every MCAP record
 VERSIONED_PACKAGES = (
     "pbrl", "torch", "torchrl", "tensordict", "gymnasium", "mujoco", "eclipse-zenoh", "mcap",
@@ -54,21 +80,62 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+class DiskFull(RuntimeError):
+    """The log's disk is full: the segment was finished in the reserve, nothing more fits."""
+
+
 class _DirectFile:
     """Unbuffered file for mcap's Writer: every record it writes reaches the kernel at once, so a
-    SIGKILL cannot lose a finished chunk sitting in a Python buffer."""
+    SIGKILL cannot lose a finished chunk sitting in a Python buffer.
 
-    def __init__(self, path: Path):
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    It never opens an existing file (O_EXCL): recorded data is never truncated. When the disk
+    fills it cuts the failed write back, deletes ``reserve`` and writes again; ``disk_full``
+    then says why, and the writer must finish the file."""
+
+    def __init__(self, path: Path, reserve: Path | None = None, reserve_bytes: int = 0):
+        self.reserve = reserve
+        self.disk_full = ""
+        if reserve is not None:
+            try:
+                fd = os.open(reserve, os.O_WRONLY | os.O_CREAT, 0o644)
+                try:
+                    os.posix_fallocate(fd, 0, reserve_bytes)
+                finally:
+                    os.close(fd)
+            except OSError as exc:
+                if exc.errno in _DISK_FULL_ERRNOS:
+                    raise DiskFull(f"no room for the log's {reserve_bytes}-byte reserve "
+                                   f"{reserve}: {exc.strerror}") from None
+                raise
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._pos = 0
 
     def write(self, data) -> int:
+        start = self._pos
+        try:
+            self._write_all(data)
+        except OSError as exc:
+            if exc.errno not in _DISK_FULL_ERRNOS or self.reserve is None or self.disk_full:
+                raise
+            os.ftruncate(self._fd, start)  # no half record before the footer
+            os.lseek(self._fd, start, os.SEEK_SET)
+            self._pos = start
+            self.release_reserve()
+            self.disk_full = exc.strerror or str(exc)
+            self._write_all(data)
+        return len(data)
+
+    def _write_all(self, data) -> None:
         view = memoryview(data)
         while view:
             n = os.write(self._fd, view)
             view = view[n:]
             self._pos += n
-        return len(data)
+
+    def release_reserve(self) -> None:
+        if self.reserve is not None:
+            self.reserve.unlink(missing_ok=True)
+            self.reserve = None
 
     def tell(self) -> int:
         return self._pos
@@ -88,42 +155,74 @@ class SequenceTracker:
     """Per (topic, source, incarnation): the next sequence number expected.
 
     A hole after a stream's first recorded message is a gap; a stream whose first recorded
-    message is not seq 0 began before the recorder listened (``before_start``)."""
+    message is not seq 0 began before the recorder listened (``before_start``). A restarted
+    recorder continues from the earlier segments' last seqs (:meth:`continue_from`)."""
 
     gaps: int = 0          # messages missing between recorded ones
     duplicates: int = 0    # messages seen again or out of order
     before_start: int = 0  # messages sent before the recorder subscribed
+    already_logged: int = 0  # messages an earlier segment holds, sent again from a cache
+    gaps_by_source: dict = field(default_factory=dict)
     _next: dict = field(default_factory=dict)
+    _logged: dict = field(default_factory=dict)  # stream -> last seq in the earlier segments
 
-    def observe(self, topic: str, header: Header) -> None:
+    def continue_from(self, last_logged: dict) -> None:
+        self._logged = dict(last_logged)
+        self._next = {stream: seq + 1 for stream, seq in last_logged.items()}
+
+    def observe(self, topic: str, header: Header) -> bool:
+        """Counts the message; False for one an earlier segment of the log already holds."""
         stream = (topic, header.source_id, header.incarnation)
         seq = header.seq
+        if seq <= self._logged.get(stream, -1):
+            self.already_logged += 1
+            return False
         expected = self._next.get(stream)
         if expected is None:
             if seq > 0:
                 self.before_start += seq
-                log.info("%s: %d message(s) from %s were sent before the recorder listened",
-                         topic, seq, header.source_id)
+                _throttled.warning("before_start", f"{topic}: {seq} message(s) from {header.source_id[:64]} "
+                                                   "were sent before the recorder listened")
             self._next[stream] = seq + 1
         elif seq == expected:
             self._next[stream] = seq + 1
         elif seq > expected:
             self.gaps += seq - expected
-            log.warning("%s: gap of %d message(s) from %s before seq %d", topic, seq - expected,
-                        header.source_id, seq)
+            source = source_name(header.source_id)
+            if source not in self.gaps_by_source and len(self.gaps_by_source) >= MAX_GAP_SOURCES:
+                source = "other"  # senders' ids come from the wire: keep the counters bounded
+            self.gaps_by_source[source] = self.gaps_by_source.get(source, 0) + seq - expected
+            _throttled.warning("gap", f"{topic}: gap of {seq - expected} message(s) from "
+                                      f"{header.source_id[:64]} before seq {seq}")
             self._next[stream] = seq + 1
         else:
             self.duplicates += 1
-            log.warning("%s: duplicate or reordered seq %d from %s (expected %d)", topic, seq,
-                        header.source_id, expected)
+            _throttled.warning("duplicate", f"{topic}: duplicate or reordered seq {seq} from "
+                                            f"{header.source_id[:64]} (expected {expected})")
+        return True
+
+
+def last_logged_seqs(path: str | Path) -> dict[tuple[str, str, int], int]:
+    """Per (topic, source, incarnation): the highest seq in the log's segments at ``path``."""
+    last: dict[tuple[str, str, int], int] = {}
+    if not segments(path):
+        return last
+    with LogReader(path) as logged:
+        for m in logged.messages():
+            if m.msg is not None:
+                header = m.msg.header
+                stream = (m.topic, header.source_id, header.incarnation)
+                last[stream] = max(header.seq, last.get(stream, -1))
+    return last
 
 
 class LogWriter:
     """MCAP file writer keyed by topic: registers schemas and channels as they first appear."""
 
-    def __init__(self, path: str | Path, chunk_size: int = CHUNK_SIZE):
+    def __init__(self, path: str | Path, chunk_size: int = CHUNK_SIZE, reserve: Path | None = None,
+                 reserve_bytes: int = DISK_RESERVE_BYTES):
         self.path = Path(path)
-        self._file = _DirectFile(self.path)
+        self._file = _DirectFile(self.path, reserve, reserve_bytes)
         self._mcap = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._mcap.start(profile=PROFILE, library=f"pbrl {package_versions()['pbrl']}")
         self._schemas: dict[str, int] = {}
@@ -134,6 +233,7 @@ class LogWriter:
         self._open_chunk_bytes = 0
         self._open_chunk_since: float | None = None
         self._finished = False
+        self.last_log_time = 0
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._mcap.add_metadata(name, {k: str(v) for k, v in values.items()})
@@ -165,6 +265,7 @@ class LogWriter:
         written_before = self._file.tell()
         self._mcap.add_message(channel, log_time, payload, publish_time, sequence & 0xFFFFFFFF)
         self.messages += 1
+        self.last_log_time = log_time
         if self._file.tell() != written_before:  # a message bigger than a chunk: written alone
             self.durable = self.messages
             self._open_chunk_bytes = 0
@@ -173,6 +274,7 @@ class LogWriter:
             self._open_chunk_bytes += record_bytes
             if self._open_chunk_since is None:
                 self._open_chunk_since = time.monotonic()
+        self._check_disk()
 
     def flush_if_older(self, seconds: float) -> None:
         if self._open_chunk_since is not None and time.monotonic() - self._open_chunk_since >= seconds:
@@ -183,6 +285,11 @@ class LogWriter:
         self.durable = self.messages
         self._open_chunk_bytes = 0
         self._open_chunk_since = None
+        self._check_disk()
+
+    def _check_disk(self) -> None:
+        if self._file.disk_full:
+            raise DiskFull(self._file.disk_full)
 
     def finish(self) -> None:
         if self._finished:
@@ -192,6 +299,7 @@ class LogWriter:
         self.durable = self.messages
         self._file.fsync()
         self._file.close()
+        self._file.release_reserve()
 
 
 @dataclass
@@ -199,30 +307,44 @@ class RecorderStats:
     received: int = 0
     bytes: int = 0
     undecodable: int = 0
+    missed: int = 0  # messages zenoh found missing that no publisher cache held any more
 
     def as_dict(self, writer: LogWriter, seq: SequenceTracker) -> dict[str, float]:
-        return {
+        out = {
             "received": self.received, "bytes": self.bytes, "undecodable": self.undecodable,
             "written": writer.messages, "durable": writer.durable, "gaps": seq.gaps,
             "duplicates": seq.duplicates, "before_start": seq.before_start,
+            "already_logged": seq.already_logged, "missed": self.missed,
         }
+        out.update({f"gaps/{source}": n for source, n in seq.gaps_by_source.items()})
+        return out
 
 
 class Recorder:
     def __init__(self, bus: Bus, out: str | Path, run_config: dict | None = None,
                  flush_interval_s: float = 0.5, stats_interval_s: float = 1.0,
-                 chunk_size: int = CHUNK_SIZE, capacity: int = 4096):
+                 chunk_size: int = CHUNK_SIZE, capacity: int = 4096,
+                 reserve_bytes: int = DISK_RESERVE_BYTES):
         self.bus = bus
         self.topics = bus.topics
-        self.writer = LogWriter(out, chunk_size)
+        first = first_segment(out)
+        for segment, report in recover_segments(first):
+            log.warning("recovered the unfinished segment %s: %d messages (reading stopped at: %s); "
+                        "its original bytes are in %s.unfinished", segment, report.messages,
+                        report.stopped_by, segment.name)
         self.seq = SequenceTracker()
+        self.seq.continue_from(last_logged_seqs(first))
+        self.segment, path = next_segment(first)
+        self.writer = LogWriter(path, chunk_size, first.with_name(first.name + ".reserve"),
+                                reserve_bytes)
         self.stats = RecorderStats()
         self.flush_interval_s = flush_interval_s
         self.stats_interval_s = stats_interval_s
+        self.failure = ""  # why the recorder stopped before it was asked to
         self._stop = threading.Event()
         self.writer.metadata("pbrl.run", {
             "run_id": bus.run_id, "started_ns": time.time_ns(), "host": socket.gethostname(),
-            "recorder": bus.process_id,
+            "recorder": bus.process_id, "segment": self.segment, "incarnation": bus.incarnation,
         })
         self.writer.metadata("pbrl.versions", package_versions())
         if run_config is not None:
@@ -231,8 +353,18 @@ class Recorder:
         # inbox would block its own publishing); they are written to the log directly.
         self._metrics = bus.publisher(self.topics.metrics(bus.process_id))
         self._status_key = self.topics.status(bus.role, bus.process_id)
-        # Subscribe last: everything above is in the file before the first message arrives.
-        self._inbox = bus.inbox(self.topics.everything, capacity=capacity)
+        # Subscribe last: everything above is in the file before the first message arrives. The
+        # history is every cached publisher's cache, now and when one appears later; recovery
+        # asks a publisher's cache for what its heartbeat shows is missing. Its own messages
+        # (remote origins only) it writes itself.
+        subscriber = zenoh.ext.declare_advanced_subscriber(
+            bus.session, self.topics.everything, zenoh.handlers.FifoChannel(capacity),
+            allowed_origin=zenoh.Locality.REMOTE,
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+            recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+        )
+        self._missed = subscriber.sample_miss_listener(zenoh.handlers.FifoChannel(1024))
+        self._inbox = Inbox(bus.session, subscriber)
         self.handle(self._status_key, bus.announce(), time.time_ns())  # now others can count on it
 
     def stop(self) -> None:
@@ -250,14 +382,24 @@ class Recorder:
             msg = decode(payload, cls, key) if cls is not None else decode_any(payload, key)
         except MessageError as exc:
             self.stats.undecodable += 1
-            log.warning("%s: kept raw on %s%s", exc, key, UNDECODABLE_SUFFIX)
+            _throttled.warning(f"undecodable {topic_kind(key)}", f"{exc}: kept raw on {key}{UNDECODABLE_SUFFIX} "
+                                              f"({self.stats.undecodable} so far)")
             self.writer.write(key + UNDECODABLE_SUFFIX, None, payload, log_time, log_time, 0)
             return
         header = msg.header
-        self.seq.observe(key, header)
-        self.writer.write(key, type(msg), payload, log_time, header.stamp_ns, header.seq)
+        if self.seq.observe(key, header):
+            # MCAP times are unsigned: a sender's negative stamp is logged with the receive time
+            publish_time = header.stamp_ns if header.stamp_ns >= 0 else log_time
+            self.writer.write(key, type(msg), payload, log_time, publish_time, header.seq)
+
+    def _count_misses(self) -> None:
+        while (miss := self._missed.try_recv()) is not None:
+            self.stats.missed += miss.nb
+            log.warning("%d message(s) from publisher %s are lost: no cache holds them any more",
+                        miss.nb, miss.source)
 
     def publish_stats(self) -> None:
+        self._count_misses()
         metrics = Metrics(role="recorder", step=self.writer.messages)
         metrics.values.update(self.stats.as_dict(self.writer, self.seq))
         self.handle(self._metrics.key, self._metrics.put(metrics), time.time_ns())
@@ -282,26 +424,48 @@ class Recorder:
             self.handle(self._status_key, self.bus.status(ProcessStatus.STOPPING), time.time_ns())
         except BusClosed:
             pass
+        except DiskFull as exc:
+            self.failure = f"disk full ({exc})"
         finally:
+            self._missed.undeclare()
             self._inbox.close()
             self.writer.finish()
+            if self.failure:
+                self.failure += (f": the log ends at {self.writer.path} with message "
+                                 f"{self.writer.messages} of this segment, logged at "
+                                 f"{iso_time(self.writer.last_log_time)}")
             log.info("recorder wrote %s", self.stats.as_dict(self.writer, self.seq))
 
 
 def run_recorder(cfg: BusConfig, run_id: str, out: str, process_id: str = "recorder",
                  run_config: dict | None = None, flush_interval_s: float = 0.5,
-                 resumed_from: dict | None = None) -> dict:
+                 resumed_from: dict | None = None,
+                 reserve_bytes: int = DISK_RESERVE_BYTES) -> int:
+    """Record until SIGINT/SIGTERM; returns the exit status (EXIT_STOP_RUN: the disk is full)."""
     with Bus(cfg, run_id, role="recorder", process_id=process_id, announce=False,
              loopback=False) as bus:
-        recorder = Recorder(bus, out, run_config=run_config, flush_interval_s=flush_interval_s)
+        try:
+            recorder = Recorder(bus, out, run_config=run_config, flush_interval_s=flush_interval_s,
+                                reserve_bytes=reserve_bytes)
+        except DiskFull as exc:
+            return _stop_run(bus, f"disk full: {exc}")
         if resumed_from:
             recorder.writer.metadata("pbrl.resumed_from", {k: str(v) for k, v in resumed_from.items()})
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: recorder.stop())
-        print(f"recording run {run_id} to {out}", flush=True)
+        print(f"recording run {run_id} to {recorder.writer.path} (segment {recorder.segment})",
+              flush=True)
         recorder.run()
+        if recorder.failure:
+            return _stop_run(bus, recorder.failure)
         result = recorder.stats.as_dict(recorder.writer, recorder.seq)
-    print(f"recorded {result['written']} messages to {out} "
+    print(f"recorded {result['written']} messages to {recorder.writer.path} "
           f"(gaps {result['gaps']}, duplicates {result['duplicates']}, "
-          f"undecodable {result['undecodable']})", flush=True)
-    return result
+          f"undecodable {result['undecodable']}, missed {result['missed']})", flush=True)
+    return 0
+
+
+def _stop_run(bus: Bus, reason: str) -> int:
+    print(f"recorder stopped: {reason}", flush=True)
+    bus.close(ProcessStatus.FAILED, reason)
+    return EXIT_STOP_RUN

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -24,6 +25,18 @@ def local(procs, tmp_path, run, *args):
 def log_messages(path: Path, pattern: str) -> list:
     with LogReader(path) as log:
         return [m for m in log.messages([pattern])]
+
+
+def labeler_acked(run_dir: Path) -> set[str]:
+    """The query ids whose label an acknowledgement confirmed, from the labelers' own records."""
+    return {json.loads(line)["query_id"] for path in (run_dir / "labels").glob("*.acks.jsonl")
+            for line in path.read_text().splitlines()}
+
+
+def message_keys(path: Path) -> set[tuple]:
+    with LogReader(path) as log:
+        return {(m.topic, m.msg.header.source_id, m.msg.header.incarnation, m.msg.header.seq)
+                for m in log.messages() if m.msg is not None}
 
 
 @pytest.mark.timeout(660)
@@ -91,16 +104,47 @@ def test_killed_actor_and_reward_service_are_restarted_and_no_acked_label_is_los
     assert re.search(r"reward-service exited with status -9; restart 1/", out), out[-3000:]
 
     log_path = run_dir / "log.mcap"
-    acks = [m.msg for m in log_messages(log_path, "acks/*") if m.msg.accepted]
+    acked = labeler_acked(run_dir)
     labels = {m.msg.query_id for m in log_messages(log_path, "labels/*")}
-    assert len(acks) >= before
-    missing = [a.query_id for a in acks if a.query_id not in labels]
-    assert not missing, f"acknowledged labels missing from the log: {missing[:10]}"
+    assert len(acked) >= before
+    missing = sorted(acked - labels)
+    assert not missing, f"labels the labeler saw acked are missing from the log: {missing[:10]}"
     # every label the service made durable (acked or not yet) is in the log too
     assert accepted_labels(run_dir) <= len(labels)
     # the restarted actor rejoined: chunks from two incarnations of actor-0
     incarnations = {m.msg.header.incarnation for m in log_messages(log_path, "traj/actor-0")}
     assert len(incarnations) == 2
+
+
+@pytest.mark.timeout(480)
+def test_killed_recorder_is_restarted_and_the_log_keeps_every_acked_label(procs, tmp_path):
+    from pbrl.logfile import recover
+
+    run = "reckill"
+    run_dir = tmp_path / "runs" / run
+    p = local(procs, tmp_path, run, "--steps", "5000", "--budget", "60")
+    wait_for(lambda: accepted_labels(run_dir) >= 10, 150, "the first labels")
+    recorder_pid = child_pid(run, "recorder")
+    os.kill(recorder_pid, signal.SIGKILL)
+    killed = tmp_path / "killed.mcap"   # copied before the restarted recorder can touch it
+    killed.write_bytes((run_dir / "log.mcap").read_bytes())
+    wait_for(lambda: (child_pid(run, "recorder") or recorder_pid) != recorder_pid, 60,
+             "the recorder to be restarted")
+
+    assert procs.wait(p, 400) == 0, procs.output(p)[-4000:]
+    assert re.search(r"recorder exited with status -9; restart 1/", procs.output(p))
+    assert (run_dir / "log.mcap.unfinished").read_bytes() == killed.read_bytes()
+    recover(killed, tmp_path / "first-recorder.mcap")
+
+    acked = labeler_acked(run_dir)
+    labels = {m.msg.query_id for m in log_messages(run_dir, "labels/*")}
+    assert len(acked) >= 50
+    missing = sorted(acked - labels)
+    assert not missing, f"{len(missing)} of {len(acked)} acked labels missing from the log: {missing[:10]}"
+    lost = message_keys(tmp_path / "first-recorder.mcap") - message_keys(run_dir)
+    assert not lost, f"{len(lost)} messages the first recorder had written are gone: {sorted(lost)[:5]}"
+    with LogReader(run_dir) as log:
+        assert len(log.segments) == 2
 
 
 def test_local_refuses_bad_settings_by_name(procs, tmp_path):

@@ -192,3 +192,85 @@ def test_bad_payloads_are_kept_counted_and_do_not_stop_the_recorder(procs, route
     assert sorted(raw[f"pbrl/{run_id}/traj/actor-0{UNDECODABLE_SUFFIX}"]) == sorted([garbage, truncated])
     assert raw[f"pbrl/{run_id}/labels/oracle-0{UNDECODABLE_SUFFIX}"] == [newer]
     assert good == [0, 1, 3, 3, 4]
+
+
+def logged_keys(path) -> set[tuple[str, int]]:
+    with LogReader(path) as log:
+        return {(m.msg.header.source_id, m.msg.header.seq) for m in log.messages(topics=["traj/*"])}
+
+
+@pytest.mark.timeout(180)
+def test_restarted_recorder_continues_in_a_new_segment_and_fetches_what_it_missed(
+        procs, router, run_id, tmp_path):
+    from pbrl.logfile import recover
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    out = run_dir / "log.mcap"
+    recorder = start_recorder(procs, router, run_id, out)
+    count = 600   # 30 s at 20 a second: the publishers outlive the restart
+    with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
+        stats = bus.subscribe(bus.topics.metrics("recorder"), S.Metrics)
+        wait_member(bus, "recorder")
+        pubs = [procs.start("-m", "pbrl.loadgen", "--run", run_id, "--id", f"pub-{i}", "--count",
+                            str(count), "--steps", "20", "--rate", "20", "--connect", router,
+                            name=f"pub-{i}") for i in range(2)]
+        wait_stats(stats, lambda v: v.get("durable", 0) >= 100, 60, recorder, procs)
+        procs.stop(recorder, signal.SIGKILL)
+        killed = out.read_bytes()
+        recover(out, tmp_path / "first-recorder.mcap")   # what the first recorder had made durable
+        time.sleep(3)                                    # published while no recorder runs
+        restarted = start_recorder(procs, router, run_id, out)
+        for p in pubs:
+            assert procs.wait(p, 120) == 0, procs.output(p)
+        wait_stats(stats, lambda v: v.get("received", 0) > 0 and v.get("written", 0) >= 10, 30,
+                   restarted, procs)
+    procs.stop(restarted, signal.SIGINT)
+    assert restarted.returncode == 0, procs.output(restarted)
+    assert "missed 0" in procs.output(restarted) and "gaps 0" in procs.output(restarted)
+
+    assert (run_dir / "log.mcap.unfinished").read_bytes() == killed   # the original bytes, kept
+    assert (run_dir / "log.1.mcap").exists()
+    with LogReader(run_dir) as log:
+        runs = log.summary().segment_runs
+    assert [r["segment"] for r in runs] == ["0", "1"] and runs[0]["incarnation"] != runs[1]["incarnation"]
+    seqs = per_source_seqs(run_dir)
+    # every message, once, in order: nothing lost to the kill or to the restart
+    assert {k: v for k, v in seqs.items()} == {f"pub-{i}": list(range(count)) for i in range(2)}
+    assert logged_keys(tmp_path / "first-recorder.mcap") <= logged_keys(run_dir)
+
+
+@pytest.mark.timeout(120)
+def test_full_disk_finishes_the_log_reports_and_stops_the_run(procs, router, run_id, tmp_path):
+    from pbrl.process import EXIT_STOP_RUN
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs to fill: {mounted.stderr.strip()}")
+    try:
+        out = disk / "log.mcap"
+        recorder = start_recorder(procs, router, run_id, out, "--disk-reserve-mb", "1")
+        with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
+            status = bus.subscribe(bus.topics.status("recorder", "recorder"), S.ProcessStatus)
+            wait_member(bus, "recorder")
+            pub = procs.start("-m", "pbrl.loadgen", "--run", run_id, "--id", "pub-0", "--count",
+                              "3000", "--steps", "20", "--connect", router, name="pub-0")
+            assert procs.wait(recorder, 60) == EXIT_STOP_RUN, procs.output(recorder)
+            failed = None
+            deadline = time.monotonic() + 10
+            while failed is None and time.monotonic() < deadline:
+                got = status.get(timeout=0.5)
+                if got is not None and got.msg.state == S.ProcessStatus.FAILED:
+                    failed = got.msg
+            procs.stop(pub)
+        assert failed is not None and "disk full" in failed.detail, failed
+        assert f"the log ends at {out}" in failed.detail
+        assert not (disk / "log.mcap.reserve").exists()
+        seqs = per_source_seqs(out)
+        # a valid, indexed log of every message before the disk filled: 3 MB of ~5.8 KB chunks
+        assert len(seqs["pub-0"]) > 300 and seqs["pub-0"] == list(range(len(seqs["pub-0"])))
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
