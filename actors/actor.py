@@ -23,8 +23,9 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from pbrl import schema as S
-from pbrl.bus import Bus
-from pbrl.policy_nets import act, from_message
+from pbrl import validate as V
+from pbrl.bus import CACHE_CHUNKS, Bus
+from pbrl.policy_nets import PolicySpec, act, from_message
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +86,7 @@ class Actor:
         for i in range(cfg.num_envs):
             env = gym.make(cfg.env)
             self.tracks.append(_EnvTrack(env, i, cfg.seed * 1000 + i))
+        self.env_spec = V.EnvSpec.of_env(self.tracks[0].env)
         self.window = cfg.window_chunks or 4 * cfg.num_envs
         self.granted_seq = self.window
         self.policy = None
@@ -95,33 +97,47 @@ class Actor:
         self.learner_received: int | None = None   # newest chunk seq the learner says it has
         self.steps = 0
         self.episode_returns: list[float] = []
-        self._chunks = bus.publisher(bus.topics.traj(bus.process_id))
+        self._chunks = bus.publisher(bus.topics.traj(bus.process_id), cache=CACHE_CHUNKS)
         self._metrics = bus.publisher(bus.topics.metrics(bus.process_id))
-        self._weights = bus.subscribe(bus.topics.policy_weights, S.PolicyWeights, capacity=2, ring=True)
-        self._credits = bus.subscribe(bus.topics.flow_credits, S.FlowControl, capacity=4, ring=True)
+        self._weights = bus.subscribe(bus.topics.policy_weights, S.PolicyWeights, capacity=2, ring=True,
+                                      check=self._check_weights)
+        self._credits = bus.subscribe(bus.topics.flow_credits, S.FlowControl, capacity=4, ring=True,
+                                      check=V.check_flow_control)
+
+    def _check_weights(self, msg: S.PolicyWeights, key: str) -> None:
+        """Weights are adopted only if their policy acts in this actor's env."""
+        V.check_policy_spec(msg, key, self.env_spec)
 
     # -- inputs
 
     def fetch_latest_policy(self) -> None:
         """A late joiner asks the learner for its current weights."""
-        for reply in self.bus.query(self.bus.topics.policy_latest, S.PolicyWeights, timeout=3.0):
-            self._take_weights(reply.msg)
+        for reply in self.bus.query(self.bus.topics.policy_latest, S.PolicyWeights, timeout=3.0,
+                                    check=self._check_weights):
+            with self.bus.refusals.guard(reply.key):
+                self._take_weights(reply.msg)
 
     def _take_weights(self, msg: S.PolicyWeights) -> None:
         # a restarted learner counts versions from 0 again: its weights replace the old learner's
         same_learner = msg.header.incarnation == self.learner_incarnation
         if self.policy is not None and same_learner and msg.version <= self.policy_version:
             return
-        self.policy, self.spec = from_message(msg, self.policy)
+        spec = PolicySpec.from_json(msg.spec_json)
+        try:
+            self.policy, self.spec = from_message(msg, self.policy if spec == self.spec else None)
+        except ValueError as exc:  # the spec passed its check, the tensors do not fit it
+            raise V.Refused(self.bus.topics.policy_weights, "tensors", str(exc)) from None
         self.policy_version = int(msg.version)
         self.learner_incarnation = msg.header.incarnation
         log.debug("policy version %d", self.policy_version)
 
     def poll(self) -> None:
         for got in self._weights.drain():
-            self._take_weights(got.msg)
+            with self.bus.refusals.guard(got.key):
+                self._take_weights(got.msg)
         for got in self._credits.drain():
-            self._take_credit(got.msg)
+            with self.bus.refusals.guard(got.key):
+                self._take_credit(got.msg)
 
     def _take_credit(self, msg: S.FlowControl) -> None:
         if msg.window_chunks:
@@ -248,6 +264,7 @@ class Actor:
         if self.episode_returns:
             values["train_return"] = float(np.mean(self.episode_returns[-10:]))
         m.values.update(values)
+        m.values.update(self.bus.refusals.as_metrics())
         self._metrics.put(m)
 
     def run(self, stop) -> None:
@@ -260,12 +277,14 @@ class Actor:
             if self.needs_policy:
                 got = self._weights.get(timeout=0.1)
                 if got is not None:
-                    self._take_weights(got.msg)
+                    with self.bus.refusals.guard(got.key):
+                        self._take_weights(got.msg)
                 continue
             if self.blocked:
                 got = self._credits.get(timeout=0.05)
                 if got is not None:
-                    self._take_credit(got.msg)
+                    with self.bus.refusals.guard(got.key):
+                        self._take_credit(got.msg)
                 self._check_stall()
                 continue
             self.blocked_since = None

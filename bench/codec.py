@@ -2,8 +2,10 @@
 
     python bench/codec.py [--json PATH]
 
-Prints MB/s of encoded bytes for encode+decode (protobuf bytes, the wire path) and for the full
-numpy -> bytes -> numpy round trip (pack, encode, decode, unpack every array). Goal: >= 300 MB/s.
+Prints MB/s of encoded bytes for encode+decode (protobuf bytes, the wire path), for decode plus
+the receiving role's check of the chunk against the env (``pbrl.validate.check_chunk``), and for
+the full numpy -> bytes -> numpy round trip (pack, encode, decode, unpack every array).
+Goal: >= 300 MB/s.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np  # noqa: E402
 
 from bench._common import machine, report  # noqa: E402
 from pbrl import schema as S  # noqa: E402
+from pbrl import validate as V  # noqa: E402
 from pbrl.loadgen import make_chunk  # noqa: E402
 
 FIELDS = ("obs", "action", "env_reward", "terminated", "truncated", "episode_id", "episode_step",
@@ -61,6 +64,14 @@ def main() -> None:
     def wire():
         S.decode(S.encode(chunk), S.TrajectoryChunk, "bench")
 
+    env = V.EnvSpec.of("HalfCheetah-v5")
+
+    def decode_only():
+        S.decode(payload, S.TrajectoryChunk, "bench")
+
+    def decode_and_check():
+        V.check_chunk(S.decode(payload, S.TrajectoryChunk, "bench"), "bench", env)
+
     def full():
         msg = S.TrajectoryChunk(env_id="HalfCheetah-v5")
         for f, a in arrays.items():
@@ -75,6 +86,8 @@ def main() -> None:
         "chunk_bytes": len(payload),
         "encode_decode_MBps": round(measure(wire, len(payload)), 1),
         "numpy_round_trip_MBps": round(measure(full, len(payload)), 1),
+        "decode_MBps": round(measure(decode_only, len(payload)), 1),
+        "decode_and_check_MBps": round(measure(decode_and_check, len(payload)), 1),
         "goal_MBps": 300,
         "machine": machine(),
     }

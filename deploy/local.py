@@ -15,8 +15,9 @@ restarted (``local.max_restarts`` times, with backoff); Ctrl-C stops the run cle
 The config file holds a ``local:`` section (LocalConfig keys) and the roles' sections (``actor:``,
 ``learner:``, ``reward_service:``, ``labeler:``); --set SECTION.KEY=VALUE overrides one key and
 flags override both. The run folder runs/<run>/ gets the resolved config (config.yaml, also in
-the log's metadata), log.mcap, tensorboard/, policy_final.pb, the reward service's state and each
-process's output in logs/.
+the log's metadata), log.mcap (and log.1.mcap, ... after a recorder restart: one log),
+tensorboard/, policy_final.pb, the reward service's state, each labeler's accepted acks in
+labels/<id>.acks.jsonl and each process's output in logs/.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class LocalConfig:
     port: int = 0                   # the router's loopback port; 0 = a free one
     max_restarts: int = 3
     restart_backoff_s: float = 1.0
+    restart_reset_s: float = 300.0   # a role that ran healthy this long has its restarts forgiven
     liveliness_timeout_s: float = 30.0
     start_timeout_s: float = 60.0
 
@@ -96,7 +98,8 @@ def profile(cfg: LocalConfig, run_dir: Path) -> dict:
                     "sac": {"learning_starts": learning_starts}},
         # pad: an episode that ends early (Hopper falling) still makes a segment, its last step
         # repeated, so the teacher can prefer staying up
-        "reward_service": {"seed": cfg.seed, "budget_total": cfg.budget, "budget_per_round": per_round,
+        "reward_service": {"env": cfg.env, "seed": cfg.seed, "budget_total": cfg.budget,
+                           "budget_per_round": per_round,
                            "short_tail": "pad",
                            "round_every_steps": max(1, cfg.steps // cfg.rounds)},
         "actor": {"env": cfg.env, "num_envs": cfg.envs_per_actor,
@@ -126,8 +129,10 @@ def resolve(file_values: dict, overrides: dict, flags: dict) -> tuple[LocalConfi
     learner = sections["learner"]
     if learner["reward"] == "model" and not local.budget:
         raise ConfigError("a run on the learned reward needs labels: set --budget above 0, or --reward env")
-    if learner["env"] != sections["actor"]["env"]:
-        raise ConfigError(f"learner.env {learner['env']!r} and actor.env {sections['actor']['env']!r} differ")
+    for section in ("actor", "reward_service"):
+        if sections[section]["env"] not in (learner["env"], ""):
+            raise ConfigError(f"learner.env {learner['env']!r} and {section}.env "
+                              f"{sections[section]['env']!r} differ")
     return local, sections
 
 
@@ -148,7 +153,8 @@ def children(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str) -
         for teacher in local.teachers:
             seen[teacher] = seen.get(teacher, 0) + 1
             name = f"labeler-{teacher}" + (f"-{seen[teacher]}" if seen[teacher] > 1 else "")
-            out.append(Child(name, "labeler", ["labeler", *common, "--id", name, "--teacher", teacher]))
+            out.append(Child(name, "labeler", ["labeler", *common, "--id", name, "--teacher", teacher,
+                                               "--acks-file", str(run_dir / "labels" / f"{name}.acks.jsonl")]))
     for i in range(local.actors):
         seed = sections["actor"]["seed"] * 1000 + local.seed * 100 + i
         out.append(Child(f"actor-{i}", "actor", ["actor", *common, "--id", f"actor-{i}", "--seed", str(seed)]))
@@ -194,7 +200,7 @@ def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | Non
     if (run_dir / "log.mcap").exists():
         raise ConfigError(f"run folder {run_dir} already holds a log: choose another --run "
                           f"(or continue it with pbrl resume {run_dir / 'log.mcap'})")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "labels").mkdir(parents=True, exist_ok=True)
     if prepare is not None:
         prepare(run_dir)
     port = local.port or free_port()
@@ -210,7 +216,8 @@ def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | Non
           + (f"{local.budget} labels ({', '.join(local.teachers)})"
              if learner["reward"] == "model" else "true reward"), flush=True)
     sup = Supervisor(kids, local.run, run_dir / "logs", max_restarts=local.max_restarts,
-                     backoff_s=local.restart_backoff_s, liveliness_timeout_s=local.liveliness_timeout_s)
+                     backoff_s=local.restart_backoff_s, liveliness_timeout_s=local.liveliness_timeout_s,
+                     restart_reset_s=local.restart_reset_s)
 
     def open_bus() -> Bus:
         try:

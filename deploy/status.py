@@ -21,6 +21,7 @@ from rich.table import Table
 
 from deploy.supervisor import Supervisor
 from pbrl import schema as S
+from pbrl import validate as V
 from pbrl.bus import Bus
 
 WAIT_ALIVE = ("recorder", "reward-service", "learner")   # others start only once these are up
@@ -35,6 +36,7 @@ class RunMonitor:
 
     def __init__(self, bus: Bus | None, tensorboard_dir: Path | None = None):
         self._metrics = bus.subscribe(bus.topics.metrics("*"), S.Metrics, capacity=4096) if bus else None
+        self.refusals = bus.refusals if bus else V.Refusals()
         self.latest: dict[str, tuple[str, int, dict[str, float]]] = {}   # source -> (role, step, values)
         self.scalars = 0
         self.writer = None
@@ -46,7 +48,14 @@ class RunMonitor:
     def poll(self) -> None:
         if self._metrics is not None:
             for got in self._metrics.drain(4096):
-                self.take(got.msg)
+                self.feed(got.msg, got.key)
+
+    def feed(self, m: S.Metrics, key: str) -> None:
+        """Take one Metrics from the bus or a log: checked, and whatever goes wrong is counted,
+        never raised (the supervising process outlives any message)."""
+        with self.refusals.guard(key):
+            V.check_metrics(m, key)
+            self.take(m)
 
     def take(self, m: S.Metrics) -> None:
         values = dict(m.values)

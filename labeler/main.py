@@ -32,10 +32,11 @@ log = logging.getLogger("labeler")
 _ID_TEMPLATE = "labeler-TEACHER"
 
 
-def run_scripted(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal) -> dict[str, int]:
+def run_scripted(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal,
+                 acks_file: str | None = None) -> dict[str, int]:
     """Label queries until stopped (or ``max_labels`` are accepted); returns the counts."""
     teacher = Teacher(cfg)
-    desk = QueryDesk(bus)
+    desk = QueryDesk(bus, acks_file)
     counts = {"sent": 0, "accepted": 0, "refused": 0, "unacked": 0}
     try:
         while not stop.is_set() and not (cfg.max_labels and counts["accepted"] >= cfg.max_labels):
@@ -48,6 +49,9 @@ def run_scripted(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal
                 choice = teacher.label(query)
             except ValueError as exc:
                 log.warning("declining query %s: %s", query.query_id, exc)
+                choice = Choice.SKIP
+            except Exception as exc:  # a query no check foresaw: counted, declined, the labeler goes on
+                bus.refusals.error(bus.topics.queries_next, exc)
                 choice = Choice.SKIP
             desk.answer(labeler_id, cfg.teacher, query, choice, time.monotonic() - arrived)
             counts["sent"] += 1
@@ -62,6 +66,7 @@ def run_scripted(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal
                 counts["refused"] += 1
                 log.warning("label for %s refused: %s", query.query_id, ack.reason)
     finally:
+        desk.close()
         teacher.close()
     return counts
 
@@ -74,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, help="human page: port (default 8000; 0 picks a free one)")
     parser.add_argument("--token", help="human page: token the page must send (required off loopback)")
     parser.add_argument("--max-labels", type=int, help="stop after this many accepted labels")
+    parser.add_argument("--acks-file", help="scripted: append each accepted ack to this JSONL file")
     args = parser.parse_args(argv)
     cfg = role_config(args, "labeler", LabelerConfig, teacher=args.teacher, seed=args.seed,
                       host=args.host, port=args.port, token=args.token, max_labels=args.max_labels)
@@ -91,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 serve(bus, cfg, labeler_id, stop)
             else:
-                counts = run_scripted(bus, cfg, labeler_id, stop)
+                counts = run_scripted(bus, cfg, labeler_id, stop, args.acks_file)
                 log.info("%s (%s): %s", labeler_id, cfg.teacher,
                          ", ".join(f"{k} {v}" for k, v in counts.items()))
         except BusClosed:

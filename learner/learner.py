@@ -24,7 +24,8 @@ from learner.config import LearnerConfig
 from learner.rewards import RewardModelSource, relabel_buffer, relabel_stale
 from learner.transitions import chunk_to_transitions
 from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl import validate as V
+from pbrl.bus import CACHE_MODELS, Bus
 from pbrl.policy_nets import act, spec_for_env, to_message
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,7 @@ class Learner:
         probe = gym.make(cfg.env)
         hidden = cfg.sac.hidden if cfg.algo == "sac" else cfg.ppo.hidden
         self.spec = spec_for_env(probe, cfg.algo, hidden)
+        self.env_spec = V.EnvSpec.of_env(probe)
         probe.close()
         if cfg.algo == "sac":
             from learner.sac import SAC
@@ -76,7 +78,7 @@ class Learner:
             from learner.ppo import PPO
 
             self.algo = PPO(self.spec, cfg.ppo, cfg.seed, cfg.total_env_steps)
-        self.rewards = RewardModelSource(bus) if cfg.reward == "model" else None
+        self.rewards = RewardModelSource(bus, self.env_spec) if cfg.reward == "model" else None
         self.relabeled = 0              # transitions relabeled by newer reward models
         self.version = 0
         self.env_steps = 0              # steps taken into training (buffer or rollout)
@@ -95,9 +97,10 @@ class Learner:
         self.train_predicted: collections.deque = collections.deque(maxlen=20)  # r̂ as trained on
         self._episode_acc: dict[tuple[str, int], np.ndarray] = collections.defaultdict(lambda: np.zeros(2))
         self._updates_at_publish = 0
-        self._chunks = bus.subscribe(bus.topics.traj_all, S.TrajectoryChunk, capacity=64)
+        self._chunks = bus.subscribe(bus.topics.traj_all, S.TrajectoryChunk, capacity=64,
+                                     check=lambda chunk, key: V.check_chunk(chunk, key, self.env_spec))
         self._latest = bus.serve(bus.topics.policy_latest)
-        self._weights = bus.publisher(bus.topics.policy_weights)
+        self._weights = bus.publisher(bus.topics.policy_weights, cache=CACHE_MODELS)
         self._credits = bus.publisher(bus.topics.flow_credits)
         self._metrics = bus.publisher(bus.topics.metrics(bus.process_id))
         self._credits_dirty = True
@@ -143,17 +146,17 @@ class Learner:
             item = self._chunks.get(timeout=wait_s)
             got = [item] if item is not None else []
         for item in got:
-            try:
-                td = chunk_to_transitions(item.msg, item.key)
-            except S.MessageError as exc:
-                log.warning("dropping chunk: %s", exc)
-                continue
-            h = item.msg.header
-            key = (h.source_id, h.incarnation)
-            self.pending.append((key, item.msg.env_index, td))
-            self.last_seq[key] = max(self.last_seq.get(key, -1), int(h.seq))
-            self.waiting[key] += 1
-            self._credits_dirty = True
+            with self.bus.refusals.guard(item.key):
+                self._receive_one(item)
+
+    def _receive_one(self, item) -> None:
+        td = chunk_to_transitions(item.msg, item.key)
+        h = item.msg.header
+        key = (h.source_id, h.incarnation)
+        self.pending.append((key, item.msg.env_index, td))
+        self.last_seq[key] = max(self.last_seq.get(key, -1), int(h.seq))
+        self.waiting[key] += 1
+        self._credits_dirty = True
 
     # -- taking chunks
 
@@ -207,7 +210,7 @@ class Learner:
             n = relabel_buffer(self.algo.buffer, self.rewards)
             self.relabeled += n
             log.info("relabeled %d transitions with reward model v%d in %.2f s", n,
-                     self.rewards.version, time.monotonic() - started)
+                     self.rewards.model.version, time.monotonic() - started)
 
     def _train(self) -> bool:
         if self.cfg.algo == "sac":
@@ -249,9 +252,10 @@ class Learner:
                 values["train_predicted_return"] = float(np.mean(self.train_predicted))
             if self.last_eval_predicted is not None:
                 values["eval_predicted_return"] = self.last_eval_predicted
-            values["reward_model_version"] = self.rewards.version
+            values["reward_model_version"] = self.rewards.model.version if self.rewards.model else 0
             values["relabeled_transitions"] = self.relabeled
         m.values.update(values)
+        m.values.update(self.bus.refusals.as_metrics())
         self._metrics.put(m)
 
     def evaluate_now(self) -> None:
@@ -282,6 +286,11 @@ class Learner:
             for m in reader.messages(["policy/weights", "traj/*"]):
                 if m.topic.endswith("/policy/weights"):
                     last = m.msg
+                    continue
+                try:
+                    V.check_chunk(m.msg, m.topic, self.env_spec)
+                except V.Refused as exc:
+                    log.warning("resume: skipping a logged chunk: %s", exc)
                     continue
                 td = chunk_to_transitions(m.msg, m.topic)
                 steps += td.shape[0]

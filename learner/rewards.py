@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from pbrl import schema as S
+from pbrl import validate as V
 from pbrl.bus import Bus
 from pbrl.reward_nets import RewardEnsemble
 
@@ -25,32 +26,47 @@ RELABEL_BATCH = 8192
 
 
 class RewardModelSource:
-    def __init__(self, bus: Bus):
+    """The newest reward model whose spec fits the run's env. Within one reward-service
+    incarnation only a newer version replaces the model; a new incarnation's versions are taken
+    as they come (so one absurd version number cannot shut out every later model)."""
+
+    def __init__(self, bus: Bus, env: V.EnvSpec | None = None):
+        self.bus = bus
         self.model: RewardEnsemble | None = None
-        self._snapshots = bus.subscribe(bus.topics.reward_model, S.RewardModelSnapshot, capacity=2, ring=True)
-        for reply in bus.query(bus.topics.reward_latest, S.RewardModelSnapshot, timeout=2.0):
-            self._take(reply.msg)
+        self.incarnation: int | None = None   # of the reward service that sent the model
+        self._local_version = 0                # counts every model taken, for relabeling
+        check = lambda msg, key: V.check_reward_spec(msg, key, env)  # noqa: E731
+        self._snapshots = bus.subscribe(bus.topics.reward_model, S.RewardModelSnapshot, capacity=2,
+                                        ring=True, check=check)
+        for reply in bus.query(bus.topics.reward_latest, S.RewardModelSnapshot, timeout=2.0, check=check):
+            with bus.refusals.guard(reply.key):
+                self._take(reply.msg)
 
     @property
     def version(self) -> int:
-        return self.model.version if self.model is not None else 0
+        """Increases with every model taken (transitions labeled by an older one are stale); the
+        sender's own version number is ``model.version``."""
+        return self._local_version
 
     def _take(self, msg: S.RewardModelSnapshot) -> bool:
-        if msg.version <= self.version:
+        same_service = msg.header.incarnation == self.incarnation
+        if self.model is not None and same_service and msg.version <= self.model.version:
             return False
         try:
             self.model = RewardEnsemble.from_snapshot(msg)
-        except ValueError as exc:
-            log.warning("ignoring reward model: %s", exc)
-            return False
+        except ValueError as exc:  # the spec passed its check, the tensors do not fit it
+            raise V.Refused(self.bus.topics.reward_model, "tensors", str(exc)) from None
+        self.incarnation = msg.header.incarnation
+        self._local_version += 1
         log.info("reward model version %d (%d labels)", msg.version, msg.num_labels)
         return True
 
     def poll(self) -> bool:
-        """Take the newest snapshot that arrived; True when the version changed."""
+        """Take the newest snapshot that arrived; True when the model changed."""
         changed = False
         for got in self._snapshots.drain():
-            changed |= self._take(got.msg)
+            with self.bus.refusals.guard(got.key):
+                changed |= self._take(got.msg)
         return changed
 
     def label(self, td: TensorDict) -> TensorDict:
@@ -65,7 +81,7 @@ class RewardModelSource:
             act = None if self.model.state_only else part["action"]
             rewards.append(self.model.predict(part["observation"], act)[1])
         td["next", "reward"] = torch.cat(rewards).unsqueeze(-1).to(td["next", "reward"].dtype)
-        td["reward_version"] = torch.full_like(td["reward_version"], self.model.version)
+        td["reward_version"] = torch.full_like(td["reward_version"], self.version)
         return td
 
 

@@ -23,9 +23,10 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Callable, Generic, TypeVar
 
 import zenoh
+import zenoh.ext
 from google.protobuf.message import Message
 
 from pbrl.config import BusConfig, ConfigError
@@ -38,6 +39,7 @@ from pbrl.schema import (
     stamp,
 )
 from pbrl.topics import Topics, check_name
+from pbrl.validate import Refused, Refusals
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +47,14 @@ M = TypeVar("M", bound=Message)
 
 _POLL_MIN_S = 50e-6
 _POLL_MAX_S = 2e-3
+MISS_HEARTBEAT_S = 1.0  # a cached publisher's last sequence number goes out this often, if it changed
+# Publisher caches (``Bus.publisher(cache=...)``) hold about 10 s of a normal run, what a recorder
+# restart (1-5 s) needs to fetch back. Every publisher is a cached (zenoh.ext advanced) one: the
+# recorder's advanced subscriber lost samples of plain publishers under load (zenoh 1.10.2).
+CACHE_DEFAULT = 16   # status, metrics, flow credits: small and infrequent
+CACHE_CHUNKS = 128   # trajectory chunks, 10-40 KB each, up to ~500 a minute per actor
+CACHE_SMALL = 512    # labels, acks and issued queries: small, but a round comes in a burst
+CACHE_MODELS = 16    # policy weights and reward models
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:
@@ -125,12 +135,17 @@ class BusClosed(RuntimeError):
 
 
 class Subscription(Generic[M]):
-    """Typed subscriber: ``get`` returns Received(key, msg); undecodable samples are counted and
-    logged, never raised into the caller's loop."""
+    """Typed subscriber: ``get`` returns Received(key, msg). A payload over the bus's size cap,
+    one that does not decode, or one that ``check(msg, key)`` refuses is counted in the bus's
+    :class:`~pbrl.validate.Refusals` and logged, never raised into the caller's loop."""
 
-    def __init__(self, inbox: Inbox, cls: type[M]):
+    def __init__(self, inbox: Inbox, cls: type[M], refusals: Refusals, max_bytes: int,
+                 check: Callable[[M, str], None] | None = None):
         self.inbox = inbox
         self.cls = cls
+        self.refusals = refusals
+        self.max_bytes = max_bytes
+        self.check = check
         self.rejected = 0
 
     def get(self, timeout: float | None = None) -> Received[M] | None:
@@ -157,11 +172,21 @@ class Subscription(Generic[M]):
     def _decode(self, sample) -> Received[M] | None:
         key = str(sample.key_expr)
         try:
-            return Received(key, decode(sample.payload.to_bytes(), self.cls, key))
+            payload = sample.payload
+            if len(payload) > self.max_bytes:
+                raise Refused(key, "too_big", f"payload of {len(payload)} bytes is over "
+                                              f"max_message_bytes {self.max_bytes}")
+            msg = decode(payload.to_bytes(), self.cls, key)
+            if self.check is not None:
+                self.check(msg, key)
+            return Received(key, msg)
         except MessageError as exc:
             self.rejected += 1
-            log.warning("%s (%d rejected so far)", exc, self.rejected)
-            return None
+            self.refusals.refuse(exc, key)
+        except Exception as exc:  # a check that failed on input it did not foresee
+            self.rejected += 1
+            self.refusals.error(key, exc)
+        return None
 
     def close(self) -> None:
         self.inbox.close()
@@ -170,17 +195,29 @@ class Subscription(Generic[M]):
 class Publisher:
     """Stamps each message with run, source, incarnation and this topic's next sequence number."""
 
-    def __init__(self, bus: "Bus", key: str, reliable: bool, block: bool):
+    def __init__(self, bus: "Bus", key: str, reliable: bool, block: bool, cache: int = 0):
         self.key = key
         self._bus = bus
-        self._pub = bus.session.declare_publisher(
-            key,
+        options = dict(
             allowed_destination=None if bus.loopback else zenoh.Locality.REMOTE,
             congestion_control=(
                 zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             ),
             reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
         )
+        if cache:
+            # zenoh.ext keeps the last ``cache`` samples for subscribers that join late or miss
+            # some (a restarted recorder); plain subscribers receive its samples as usual.
+            self._pub = zenoh.ext.declare_advanced_publisher(
+                bus.session, key, **options,
+                cache=zenoh.ext.CacheConfig(cache, replies_config=zenoh.ext.RepliesConfig(
+                    congestion_control=zenoh.CongestionControl.BLOCK)),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                    heartbeat=None, sporadic_heartbeat=MISS_HEARTBEAT_S),
+                publisher_detection=True,
+            )
+        else:
+            self._pub = bus.session.declare_publisher(key, **options)
         self.seq = 0
         self._lock = threading.Lock()
 
@@ -217,6 +254,7 @@ class Bus:
         self.topics = Topics(run_id)
         self.incarnation = new_incarnation()
         self.loopback = loopback
+        self.refusals = Refusals()   # what this process refused of the bus's input, by reason
         self.session = open_session(cfg)
         self._closed = False
         self._reply_seq = 0
@@ -235,8 +273,11 @@ class Bus:
 
     # -- publishing
 
-    def publisher(self, key: str, *, reliable: bool = True, block: bool = True) -> Publisher:
-        return Publisher(self, key, reliable, block)
+    def publisher(self, key: str, *, reliable: bool = True, block: bool = True,
+                  cache: int = CACHE_DEFAULT) -> Publisher:
+        """``cache``: keep this many of the last messages for late subscribers to fetch (what a
+        restarted recorder missed); 0 = a plain zenoh publisher."""
+        return Publisher(self, key, reliable, block, cache)
 
     def status(self, state: int, detail: str = "", **info: str) -> bytes:
         msg = ProcessStatus(
@@ -254,8 +295,12 @@ class Bus:
         handler = (zenoh.handlers.RingChannel if ring else zenoh.handlers.FifoChannel)(capacity)
         return Inbox(self.session, self.session.declare_subscriber(key, handler))
 
-    def subscribe(self, key: str, cls: type[M], capacity: int = 256, ring: bool = False) -> Subscription[M]:
-        return Subscription(self.inbox(key, capacity, ring), cls)
+    def subscribe(self, key: str, cls: type[M], capacity: int = 256, ring: bool = False,
+                  check: Callable[[M, str], None] | None = None) -> Subscription[M]:
+        """Decoded messages of ``key``; ``check(msg, key)`` (a :mod:`pbrl.validate` check) refuses
+        the ones a role must not use."""
+        return Subscription(self.inbox(key, capacity, ring), cls, self.refusals,
+                            self.cfg.max_message_bytes, check)
 
     def serve(self, key: str, capacity: int = 64) -> Inbox:
         """A queryable on ``key``; ``get`` returns zenoh.Query objects to answer with :meth:`reply`."""
@@ -268,9 +313,10 @@ class Bus:
 
     def query(
         self, key: str, cls: type[M], request: Message | None = None, timeout: float = 5.0,
-        parameters: str = "",
+        parameters: str = "", check: Callable[[M, str], None] | None = None,
     ) -> list[Received[M]]:
-        """Ask every queryable on ``key``; returns their decoded replies (maybe none)."""
+        """Ask every queryable on ``key``; returns their decoded replies (maybe none) that
+        ``check`` does not refuse."""
         payload = None
         if request is not None:
             stamp(request.header, self.run_id, self.process_id, self._reply_seq, self.incarnation)
@@ -283,10 +329,11 @@ class Bus:
                 log.warning("query %s: error reply %s", key, reply.err.payload.to_bytes()[:200])
                 continue
             sample_key = str(reply.ok.key_expr)
-            try:
-                out.append(Received(sample_key, decode(reply.ok.payload.to_bytes(), cls, sample_key)))
-            except MessageError as exc:
-                log.warning("%s", exc)
+            with self.refusals.guard(sample_key):
+                msg = decode(reply.ok.payload.to_bytes(), cls, sample_key)
+                if check is not None:
+                    check(msg, sample_key)
+                out.append(Received(sample_key, msg))
         return out
 
     def members(self, role: str = "*") -> list[str]:

@@ -43,9 +43,9 @@ def _record(args: argparse.Namespace) -> int:
 
         with LogReader(args.resumed_from) as old:
             links = {"file": args.resumed_from, "run_id": old.run_id}
-    run_recorder(cfg, args.run, args.out, process_id=args.id, run_config=run_config,
-                 flush_interval_s=args.flush_interval, resumed_from=links)
-    return 0
+    return run_recorder(cfg, args.run, args.out, process_id=args.id, run_config=run_config,
+                        flush_interval_s=args.flush_interval, resumed_from=links,
+                        reserve_bytes=int(args.disk_reserve_mb * (1 << 20)))
 
 
 def _log_info(args: argparse.Namespace) -> int:
@@ -57,14 +57,20 @@ def _log_info(args: argparse.Namespace) -> int:
 
 
 def _log_recover(args: argparse.Namespace) -> int:
-    from pbrl.logfile import recover
+    from pbrl.logfile import recover, recover_segments
 
-    report = recover(args.file, args.out)
-    print(
-        f"recovered {report.messages} messages in {report.chunks} chunks "
-        f"and {report.metadata} metadata records into {args.out}; reading stopped at: "
-        f"{report.stopped_by}"
-    )
+    if args.out:
+        done = [(args.out, recover(args.file, args.out))]
+    else:
+        done = recover_segments(args.file)
+        if not done:
+            print(f"{args.file}: every segment is finished; nothing to recover")
+    for out, report in done:
+        print(
+            f"recovered {report.messages} messages in {report.chunks} chunks "
+            f"and {report.metadata} metadata records into {out}; reading stopped at: "
+            f"{report.stopped_by}" + ("" if args.out else f" (original bytes: {out}.unfinished)")
+        )
     return 0
 
 
@@ -146,7 +152,7 @@ def _tensorboard(args: argparse.Namespace) -> int:
         with LogReader(args.file) as log:
             run_id = log.run_id
             for m in log.messages(["metrics/*"]):
-                monitor.take(m.msg)
+                monitor.feed(m.msg, m.topic)
         monitor.close()
         print(f"wrote {monitor.scalars} scalars of run {run_id} to {args.out}")
         return 0
@@ -173,10 +179,24 @@ def _report(args: argparse.Namespace) -> int:
 
     from pbrl.report import report
 
-    out = args.out or str(Path(args.file).with_suffix("")) + "-report"
+    path = Path(args.file)
+    default = path / "report" if path.is_dir() else path.with_name(path.stem + "-report")
+    out = args.out or str(default)
     files, text = report(args.file, out)
     print(text)
     print("plots: " + ", ".join(str(f) for f in files))
+    return 0
+
+
+def _state_repair(args: argparse.Namespace) -> int:
+    from reward_service.store import StateError, repair_journal
+
+    try:
+        report = repair_journal(args.dir)
+    except StateError as exc:
+        print(f"pbrl state repair: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(report.lines()))
     return 0
 
 
@@ -207,17 +227,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="record every message of a run to an MCAP file")
     add_bus_arguments(p)
     p.add_argument("--run", required=True, help="run id")
-    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.add_argument("--out", required=True,
+                   help="the run's log, e.g. runs/RUN/log.mcap; a restarted recorder continues it "
+                        "in a new segment (log.1.mcap, ...), never truncating one")
     p.add_argument("--id", default="recorder", help="this process's id (default recorder)")
     p.add_argument("--run-config", help="YAML file of the run's config, stored as MCAP metadata")
     p.add_argument("--resumed-from", help="the log of the run this one continues (linked in metadata)")
     p.add_argument("--flush-interval", type=float, default=0.5,
                    help="close an open chunk after this many seconds (default 0.5)")
+    p.add_argument("--disk-reserve-mb", type=float, default=8,
+                   help="disk space held back to finish the log when the disk fills (default 8)")
     p.set_defaults(func=_record)
 
     p = sub.add_parser("replay", help="play a recorded run back onto the bus under a new run id")
     add_bus_arguments(p)
-    p.add_argument("file", help="MCAP log of a run")
+    p.add_argument("file", help="a run folder or its log file (all segments are read)")
     p.add_argument("--speed", type=float, default=1.0,
                    help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     p.add_argument("--run", help="the new run id (default replay-<date>-<time>)")
@@ -230,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("offline", help="refit the reward model or train a policy from a run's log")
     off = p.add_subparsers(dest="offline_command", required=True, metavar="WHAT")
     q = off.add_parser("reward", help="refit the reward ensemble from the logged labels")
-    q.add_argument("file")
+    q.add_argument("file", help="a run folder or its log file (all segments are read)")
     q.add_argument("--teacher", help="relabel every logged query with this scripted teacher first")
     q.add_argument("--eps", type=float, help="the mistake teacher's error rate (labeler epsilon)")
     q.add_argument("--seed", type=int, default=0, help="the teacher's seed")
@@ -239,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", help="write the refit model (RewardModelSnapshot) to this file")
     q.set_defaults(func=_offline_reward)
     q = off.add_parser("policy", help="train a policy offline (IQL or CQL) on the logged transitions")
-    q.add_argument("file")
+    q.add_argument("file", help="a run folder or its log file (all segments are read)")
     q.add_argument("--algo", choices=("iql", "cql"))
     q.add_argument("--updates", type=int, help="gradient updates (default 20000)")
     q.add_argument("--reward", choices=("model", "env"), default="model",
@@ -251,26 +275,35 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tensorboard", help="TensorBoard scalars of a live run (--run) or of a log (FILE)")
     add_bus_arguments(p)
-    p.add_argument("file", nargs="?", help="MCAP log to convert (omit with --run)")
+    p.add_argument("file", nargs="?", help="a run folder or log to convert (omit with --run)")
     p.add_argument("--run", help="follow this live run until Ctrl-C")
     p.add_argument("--id", default="tensorboard", help="this process's id on the bus")
     p.add_argument("--out", required=True, help="TensorBoard log directory")
     p.set_defaults(func=_tensorboard)
 
     p = sub.add_parser("report", help="PNG plots and a text summary of a run from its log")
-    p.add_argument("file")
-    p.add_argument("--out", help="directory for the plots (default FILE without .mcap + -report)")
+    p.add_argument("file", help="a run folder or its log file (all segments are read)")
+    p.add_argument("--out", help="directory for the plots (default RUN_DIR/report, or FILE without "
+                                 ".mcap + -report)")
     p.set_defaults(func=_report)
 
     p = sub.add_parser("log", help="inspect or repair MCAP logs")
     log_sub = p.add_subparsers(dest="log_command", required=True, metavar="ACTION")
     q = log_sub.add_parser("info", help="topics, message counts, time span, config")
-    q.add_argument("file")
+    q.add_argument("file", help="a run folder or a log file (all its segments are read)")
     q.set_defaults(func=_log_info)
     q = log_sub.add_parser("recover", help="rewrite a killed recorder's file as a valid indexed one")
-    q.add_argument("file")
-    q.add_argument("-o", "--out", required=True, help="the new file")
+    q.add_argument("file", help="a run folder or a log: its unfinished segments are rewritten in "
+                                "place, the original bytes kept as <segment>.unfinished")
+    q.add_argument("-o", "--out", help="write the recovered copy of one FILE here instead")
     q.set_defaults(func=_log_recover)
+
+    p = sub.add_parser("state", help="inspect or repair a reward service's state directory")
+    state_sub = p.add_subparsers(dest="state_command", required=True, metavar="ACTION")
+    q = state_sub.add_parser("repair", help="rewrite a damaged journal with every intact record, "
+                                            "keeping the original beside it")
+    q.add_argument("dir", help="the state directory (--state-dir of the reward service)")
+    q.set_defaults(func=_state_repair)
     return parser
 
 

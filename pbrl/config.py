@@ -8,6 +8,7 @@ keys from a YAML file given with ``--config``; flags override the file.
     listen: []
     multicast_scouting: false
     zenoh_config: deploy/tls.json5   # optional: a full zenoh config file, for TLS and the like
+    max_message_bytes: 67108864      # larger messages are dropped by zenoh and refused by pbrl
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ class BusConfig:
     listen: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     zenoh_config: str | None = None
+    # zenoh drops a message larger than this when it reassembles it (its own default is 1 GiB);
+    # a subscriber also refuses a payload over it
+    max_message_bytes: int = 64 << 20
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -55,6 +59,7 @@ class BusConfig:
             "connect/endpoints": self.connect,
             "listen/endpoints": self.listen,
             "scouting/multicast/enabled": self.multicast_scouting,
+            "transport/link/rx/max_message_size": self.max_message_bytes,
         }
 
 

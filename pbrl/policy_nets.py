@@ -123,9 +123,18 @@ def to_message(policy: nn.Module, spec: PolicySpec, version: int, **fields) -> S
 
 
 def from_message(msg: S.PolicyWeights, policy: nn.Module | None = None) -> tuple[nn.Module, PolicySpec]:
-    """Rebuild (or update in place) a policy from a PolicyWeights message."""
+    """Rebuild (or update in place) a policy from a PolicyWeights message. Raises ValueError, and
+    leaves ``policy`` as it was, when the tensors do not fit the network."""
     spec = PolicySpec.from_json(msg.spec_json)
     policy = policy if policy is not None else build_policy(spec)
     tensors = {k: torch.from_numpy(np.array(v)) for k, v in S.unpack_named(msg.tensors).items()}
+    expected = policy.state_dict()
+    if set(tensors) != set(expected):
+        raise ValueError(f"policy weights v{msg.version}: tensors {sorted(tensors)[:6]} do not match "
+                         f"the network's {sorted(expected)[:6]}")
+    for name, value in tensors.items():
+        if value.shape != expected[name].shape or value.dtype != expected[name].dtype:
+            raise ValueError(f"policy weights v{msg.version}: {name} is {value.dtype} {list(value.shape)}, "
+                             f"the network needs {expected[name].dtype} {list(expected[name].shape)}")
     policy.load_state_dict(tensors)
     return policy, spec

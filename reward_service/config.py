@@ -20,6 +20,9 @@ SHORT_TAILS = ("drop", "pad")
 class RewardServiceConfig:
     seed: int = 0
     torch_threads: int = 1
+    env: str = ""                      # the run's gymnasium id: chunks must fit its sizes ("": the
+                                       # first chunk's sizes are the pool's)
+    max_predict_rows: int = 100_000    # rows of one reward/predict request
 
     # the model: K MLP members r̂(s,a), or r̂(s) with state_only
     ensemble_size: int = 3
@@ -74,7 +77,7 @@ class RewardServiceConfig:
             raise ConfigError(f"reward_service.short_tail {self.short_tail!r} is not one of {', '.join(SHORT_TAILS)}")
         positive = ("ensemble_size", "minibatch_size", "epochs", "segment_length", "pool_size",
                     "oversampling", "acquisition_size", "near_on_policy_episodes", "norm_samples",
-                    "torch_threads")
+                    "torch_threads", "max_predict_rows")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ConfigError(f"reward_service.{name} must be at least 1, not {getattr(self, name)}")

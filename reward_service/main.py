@@ -27,9 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pbrl.bus import Bus, BusClosed
+from pbrl import validate as V
+from pbrl.bus import CACHE_MODELS, CACHE_SMALL, Bus, BusClosed
 from pbrl.config import bus_config_from_args
-from pbrl.process import StopSignal, role_config, role_parser
+from pbrl.process import EXIT_STOP_RUN, StopSignal, role_config, role_parser
 from pbrl.reward_nets import RewardEnsemble
 from pbrl.schema import (
     Label,
@@ -52,7 +53,7 @@ from reward_service import acquisition
 from reward_service.config import RewardServiceConfig
 from reward_service.pool import PoolError, SegmentPool
 from reward_service.queries import LabelBudget, QueryBook
-from reward_service.store import StateError, StateStore
+from reward_service.store import JournalDamaged, StateError, StateStore
 from reward_service.training import (
     FitResult,
     LabelSet,
@@ -98,8 +99,12 @@ class RewardService:
         self.fitted_upto = 0      # trainable labels the current model (or the running fit) has seen
         saved = store.load_model()
         if saved is not None:
-            self.model = RewardEnsemble.from_snapshot(decode(saved, RewardModelSnapshot, str(store.dir)))
-            self.fitted_upto = self.model.num_labels
+            try:
+                self.model = RewardEnsemble.from_snapshot(decode(saved, RewardModelSnapshot, str(store.dir)))
+                self.fitted_upto = self.model.num_labels
+            except (ValueError, KeyError, TypeError) as exc:  # MessageError is a ValueError
+                log.warning("%s/model.pb is not a usable model (%s): ignored; the model is refit from the "
+                            "labels and its versions start again at 1", store.dir, exc)
         self.env_steps_base = store.load_env_steps()   # seen before this start (restart, resume)
         self.last_fit: FitResult | None = None
         self.env_agreement = float("nan")
@@ -109,13 +114,15 @@ class RewardService:
         self.counts = {"chunks_rejected": 0, "chunks_missed": 0, "predict_requests": 0,
                        "predict_errors": 0, "acquisitions": 0}
         t = bus.topics
-        self._chunks = bus.subscribe(t.traj_all, TrajectoryChunk, capacity=256, ring=True)
-        self._labels = bus.subscribe(t.labels_all, Label, capacity=1024)
+        self.env_spec = V.EnvSpec.of(cfg.env) if cfg.env else None
+        self._chunks = bus.subscribe(t.traj_all, TrajectoryChunk, capacity=256, ring=True,
+                                     check=lambda chunk, key: V.check_chunk(chunk, key, self.env_spec))
+        self._labels = bus.subscribe(t.labels_all, Label, capacity=1024, check=V.check_label)
         self._predict = bus.serve(t.reward_predict)
         self._latest = bus.serve(t.reward_latest)
         self._next = bus.serve(t.queries_next)
-        self._model_pub = bus.publisher(t.reward_model)
-        self._issued_pub = bus.publisher(t.queries_issued)
+        self._model_pub = bus.publisher(t.reward_model, cache=CACHE_MODELS)
+        self._issued_pub = bus.publisher(t.queries_issued, cache=CACHE_SMALL)
         self._metrics_pub = bus.publisher(t.metrics(bus.process_id))
         self._ack_pubs: dict = {}
         self._metrics_due = 0.0
@@ -161,7 +168,11 @@ class RewardService:
         while (q := self._predict.get(timeout=0)) is not None:
             served = True
             self.counts["predict_requests"] += 1
-            reply = self._predict_reply(q)
+            try:
+                reply = self._predict_reply(q)
+            except Exception as exc:  # an input no check foresaw: counted, answered, the service goes on
+                self.bus.refusals.error(str(q.key_expr), exc)
+                reply = RewardPredictReply(error=f"the request could not be served ({type(exc).__name__})")
             if reply.error:
                 self.counts["predict_errors"] += 1
             self.bus.reply(q, reply)
@@ -180,13 +191,18 @@ class RewardService:
             reply.error = "empty request: send a RewardPredictRequest with obs [B, ...] and action [B, ...]"
             return reply
         try:
+            if len(q.payload) > self.bus.cfg.max_message_bytes:
+                raise V.Refused(key, "too_big", f"request of {len(q.payload)} bytes is over max_message_bytes")
             req = decode(q.payload.to_bytes(), RewardPredictRequest, key)
             if not req.obs.dtype:
                 raise ValueError(f"request has no obs: send obs [B, {self.model.obs_dim}]")
-            obs = unpack(req.obs, "obs", key)
-            act = unpack(req.action, "action", key) if req.action.dtype else None
+            obs, act = V.check_predict_request(req, key, self.cfg.max_predict_rows)
             members, mean, std = self.model.predict(obs, act)
-        except (MessageError, ValueError) as exc:
+        except MessageError as exc:
+            self.bus.refusals.refuse(exc, key)
+            reply.error = str(exc)
+            return reply
+        except ValueError as exc:
             reply.error = str(exc)
             return reply
         pack(members.numpy(), reply.member_reward)
@@ -203,7 +219,8 @@ class RewardService:
             q.drop()
         while (q := self._next.get(timeout=0)) is not None:
             busy = True
-            self._hand_out(q)
+            with self.bus.refusals.guard(str(q.key_expr)):
+                self._hand_out(q)
             q.drop()
         return busy
 
@@ -227,45 +244,57 @@ class RewardService:
     def _take_labels(self) -> bool:
         got = self._labels.drain(256)
         for rec in got:
-            label = rec.msg
-            topic_id = rec.key.rsplit("/", 1)[-1]
-            if label.labeler_id and label.labeler_id != topic_id:
-                reason = (f"labeler_id {label.labeler_id!r} does not match the topic labels/{topic_id}: "
-                          "publish on labels/<your labeler_id>")
-                self.book.refused += 1
-            else:
-                if not label.labeler_id:
-                    label.labeler_id = topic_id
-                reason = self.book.answer(label, topic_id)
-                if not reason and label_value(label.choice) is not None:
-                    self.labels.add(*self.book.labeled[-1])
-            ack = LabelAck(query_id=label.query_id, labeler_id=topic_id, accepted=not reason,
-                           reason=reason, labels_total=self.book.answered,
-                           queue_length=self.book.queue_length, budget_total=self.cfg.budget_total)
-            if topic_id not in self._ack_pubs:
-                self._ack_pubs[topic_id] = self.bus.publisher(self.bus.topics.acks(topic_id))
-            self._ack_pubs[topic_id].put(ack)
-            if reason:
-                log.info("label from %s refused: %s", topic_id, reason)
+            with self.bus.refusals.guard(rec.key):
+                self._take_label(rec)
         return bool(got)
+
+    def _take_label(self, rec) -> None:
+        label = rec.msg
+        topic_id = rec.key.rsplit("/", 1)[-1]
+        try:
+            check_name("labeler id", topic_id)
+        except ValueError as exc:
+            raise V.Refused(rec.key, "labeler_id", str(exc)) from None
+        if label.labeler_id and label.labeler_id != topic_id:
+            reason = (f"labeler_id {label.labeler_id!r} does not match the topic labels/{topic_id}: "
+                      "publish on labels/<your labeler_id>")
+            self.book.refused += 1
+        else:
+            if not label.labeler_id:
+                label.labeler_id = topic_id
+            reason = self.book.answer(label, topic_id)
+            if not reason and label_value(label.choice) is not None:
+                self.labels.add(*self.book.labeled[-1])
+        ack = LabelAck(query_id=label.query_id, labeler_id=topic_id, accepted=not reason,
+                       reason=reason, labels_total=self.book.answered,
+                       queue_length=self.book.queue_length, budget_total=self.cfg.budget_total)
+        if topic_id not in self._ack_pubs:
+            self._ack_pubs[topic_id] = self.bus.publisher(self.bus.topics.acks(topic_id), cache=CACHE_SMALL)
+        self._ack_pubs[topic_id].put(ack)
+        if reason:
+            log.info("label from %s refused: %s", topic_id, reason)
 
     # ------------------------------------------------------------------ chunks
 
     def _take_chunks(self) -> bool:
         got = self._chunks.drain(64)
         for rec in got:
-            h = rec.msg.header
-            stream = (h.source_id, h.incarnation)
-            last = self._seq.get(stream)
-            if last is not None and h.seq > last + 1:
-                self.counts["chunks_missed"] += h.seq - last - 1
-            self._seq[stream] = h.seq
-            try:
-                self.pool.add_chunk(rec.msg, h.source_id, h.incarnation)
-            except PoolError as exc:
-                self.counts["chunks_rejected"] += 1
-                log.warning("%s (%d chunks rejected)", exc, self.counts["chunks_rejected"])
+            with self.bus.refusals.guard(rec.key):
+                self._take_chunk(rec)
         return bool(got)
+
+    def _take_chunk(self, rec) -> None:
+        h = rec.msg.header
+        stream = (h.source_id, h.incarnation)
+        last = self._seq.get(stream)
+        if last is not None and h.seq > last + 1:
+            self.counts["chunks_missed"] += h.seq - last - 1
+        self._seq[stream] = h.seq
+        try:
+            self.pool.add_chunk(rec.msg, h.source_id, h.incarnation)
+        except PoolError as exc:
+            self.counts["chunks_rejected"] += 1
+            log.warning("%s (%d chunks rejected)", exc, self.counts["chunks_rejected"])
 
     # ------------------------------------------------------------------ training
 
@@ -445,6 +474,7 @@ class RewardService:
             **self.pool.stats,
             "env_steps": self.env_steps,
             **self.counts,
+            **self.bus.refusals.as_metrics(),
         }
         self._metrics_pub.put(Metrics(role=ROLE, step=book.answered, values=values))
 
@@ -461,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
         store = StateStore(state_dir)
     except StateError as exc:
         print(f"pbrl {ROLE}: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_STOP_RUN if isinstance(exc, JournalDamaged) else 2
     stop = StopSignal()
     try:
         # announce only once every queryable is declared, so a peer that sees us can ask at once

@@ -111,3 +111,44 @@ def test_learner_process_relabels_its_buffer_when_a_version_arrives(procs, route
         models.put(snapshot(2, seed=2))
         second = latest(lambda v: v.get("reward_model_version") == 2, "version 2 never reached the learner")
         assert second["relabeled_transitions"] >= first["relabeled_transitions"] + first["env_steps"]
+
+
+def test_reward_models_are_adopted_by_incarnation_and_env(run_id):
+    """From one reward-service incarnation only newer versions; a new incarnation's versions as
+    they come (an absurd version cannot shut out the real service); never another env's model."""
+    from pbrl.validate import EnvSpec
+
+    port = free_port()
+    listen = BusConfig(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"])
+    join = BusConfig(mode="peer", connect=[f"tcp/127.0.0.1:{port}"])
+    pendulum = EnvSpec("Pendulum-v1", (3,), (1,), False, 0, (-2.0,), (2.0,))
+    with Bus(listen, run_id, role="tester", process_id="learner") as bus:
+        source = RewardModelSource(bus, pendulum)
+
+        def served(version: int) -> bool:
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                if source.poll():
+                    return source.model.version == version
+                time.sleep(0.02)
+            return False
+
+        with Bus(join, run_id, role="tester", process_id="stranger") as stranger:
+            time.sleep(0.5)
+            stranger.publisher(stranger.topics.reward_model).put(snapshot((1 << 64) - 1, seed=9))
+            assert served((1 << 64) - 1)
+            other_env = RewardEnsemble(17, 6, members=3, hidden=[16, 16]).to_snapshot()
+            other_env.version = 5
+            stranger.publisher(stranger.topics.reward_model).put(other_env)
+            time.sleep(0.5)
+            assert not source.poll() and bus.refusals.counts.get("refused/reward/model/env") == 1
+        with Bus(join, run_id, role="tester", process_id="reward-service") as service:
+            time.sleep(0.5)
+            models = service.publisher(service.topics.reward_model)
+            models.put(snapshot(3, seed=3))
+            assert served(3), "a new incarnation's model is taken whatever its version"
+            models.put(snapshot(2, seed=2))
+            time.sleep(0.5)
+            assert not source.poll() and source.model.version == 3, "an older version of the same incarnation is not"
+            models.put(snapshot(4, seed=4))
+            assert served(4)

@@ -1,0 +1,119 @@
+"""The checks of pbrl/validate.py refuse every bad case of tests/fuzz_cases.py and let good
+messages through; a guarded handler counts what goes wrong and lets the caller go on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import fuzz_cases as F
+from pbrl import schema as S
+from pbrl import validate as V
+from pbrl.policy_nets import build_policy, from_message, spec_for_env, to_message
+from pbrl.reward_nets import RewardEnsemble
+
+PENDULUM = V.EnvSpec("Pendulum-v1", (3,), (1,), False, 0, (-2.0,), (2.0,))
+
+
+def roundtrip(msg):
+    """The message as a receiver sees it: encoded and decoded again."""
+    return S.decode(S.encode(msg), type(msg), "test")
+
+
+def test_env_spec_of_a_registered_env_and_refusal_of_module_ids():
+    assert V.EnvSpec.of("Pendulum-v1") == PENDULUM
+    hopper = V.EnvSpec.of("Hopper-v5")
+    assert (hopper.obs_shape, hopper.act_shape, hopper.nq, hopper.nv) == ((11,), (3,), 6, 6)
+    for bad in ("os:system", "not.a.module:Env", "NoSuchEnv-v9", ""):
+        with pytest.raises(V.Refused) as err:
+            V.check_env_id(bad, "t")
+        assert err.value.reason == "env"
+
+
+def test_every_bad_chunk_is_refused_and_a_good_one_passes():
+    rng = np.random.default_rng(0)
+    V.check_chunk(roundtrip(F.pendulum_chunk(rng)), "traj/a", PENDULUM)
+    reasons = set()
+    for i, chunk in enumerate(F.bad_chunks(rng)):
+        with pytest.raises(S.MessageError) as err:
+            V.check_chunk(roundtrip(chunk), "traj/a", PENDULUM)
+            raise AssertionError(f"bad chunk {i} passed")
+        reasons.add(getattr(err.value, "reason", "undecodable"))
+    assert {"shape", "nonfinite", "too_big", "env", "missing", "dtype"} <= reasons, reasons
+
+
+def refused_or_unbuildable(messages, check, build) -> None:
+    """Each message is refused by ``check``, or passes it and ``build`` raises ValueError."""
+    for msg in messages:
+        msg = roundtrip(msg)
+        try:
+            check(msg, "t", PENDULUM)
+        except S.MessageError:
+            continue
+        with pytest.raises(ValueError):  # passes the spec check: the tensors do not fit
+            build(msg)
+
+
+def test_policy_weights_must_act_in_the_env_and_fit_the_network():
+    import gymnasium as gym
+
+    env = gym.make("Pendulum-v1")
+    spec = spec_for_env(env, "sac", [8, 8])
+    good = roundtrip(to_message(build_policy(spec), spec, 3))
+    V.check_policy_spec(good, "policy/weights", PENDULUM)
+    policy, _ = from_message(good)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    refused_or_unbuildable(F.bad_weights(np.random.default_rng(0)), V.check_policy_spec,
+                           lambda msg: from_message(msg, policy))
+    for name, value in policy.state_dict().items():  # a refused message changed nothing
+        torch.testing.assert_close(value, before[name])
+
+
+def test_reward_snapshots_must_describe_an_ensemble_for_the_env():
+    good = RewardEnsemble(3, 1, members=3, hidden=[8, 8]).to_snapshot()
+    V.check_reward_spec(roundtrip(good), "reward/model", PENDULUM)
+    refused_or_unbuildable(F.bad_models(np.random.default_rng(0)), V.check_reward_spec,
+                           RewardEnsemble.from_snapshot)
+
+
+@pytest.mark.parametrize("make, check", [
+    (lambda: F.bad_labels(np.random.default_rng(0))[:4], V.check_label),
+    (F.bad_metrics, V.check_metrics),
+    (F.bad_statuses, V.check_status),
+    (lambda: F.bad_queries(np.random.default_rng(0)), V.check_query),
+    (lambda: F.bad_credits(), V.check_flow_control),
+])
+def test_small_messages_out_of_range_are_refused(make, check):
+    for msg in make():
+        if isinstance(msg, S.Metrics) and msg.role == "learner" and msg.step == 5 and len(msg.values) < 10:
+            check(roundtrip(msg), "metrics/x")   # NaN and inf values are allowed metrics
+            continue
+        with pytest.raises(V.Refused):
+            check(roundtrip(msg), "x")
+
+
+def test_predict_requests_over_the_row_cap_are_refused_before_any_allocation():
+    req = S.RewardPredictRequest(obs=S.Array(dtype="<f4", shape=[10 ** 12, 3], data=b""))
+    with pytest.raises(V.Refused) as err:
+        V.check_predict_request(roundtrip(req), "reward/predict", max_rows=1000)
+    assert err.value.reason == "too_big" and "max_predict_rows" in str(err.value)
+    ok = S.RewardPredictRequest()
+    S.pack(np.zeros((10, 3), np.float32), ok.obs)
+    obs, act = V.check_predict_request(roundtrip(ok), "reward/predict", max_rows=1000)
+    assert obs.shape == (10, 3) and act is None
+
+
+def test_guard_counts_refusals_and_errors_by_topic_and_reason_and_lets_the_caller_go_on():
+    refusals = V.Refusals()
+    for i in range(3):
+        with refusals.guard("pbrl/run/traj/stranger-" + str(i)):
+            raise V.Refused("pbrl/run/traj/x", "shape", "bad")
+    with refusals.guard("pbrl/run/policy/weights"):
+        raise IndexError("boom")
+    with refusals.guard("pbrl/run/policy/weights"):
+        pass
+    assert refusals.counts == {"refused/traj/shape": 3, "refused/policy/weights/error_IndexError": 1}
+    with pytest.raises(OSError):       # the role's own disk failing is not an input's fault
+        with refusals.guard("pbrl/run/labels/a"):
+            raise OSError(28, "No space left on device")
