@@ -1,6 +1,7 @@
 """The learner's hyperparameters: one typed place per algorithm.
 
-YAML section ``learner:`` holds LearnerConfig keys plus ``sac:`` and ``ppo:`` sub-sections:
+YAML section ``learner:`` holds LearnerConfig keys plus one sub-section per algorithm, named as
+``algo`` names it (``sac:``, ``ppo:``):
 
     learner:
       algo: sac
@@ -11,7 +12,8 @@ YAML section ``learner:`` holds LearnerConfig keys plus ``sac:`` and ``ppo:`` su
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
+
 from pbrl.config import ConfigError
 
 
@@ -75,8 +77,9 @@ class LearnerConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self):
-        if self.algo not in ("sac", "ppo"):
-            raise ConfigError(f"learner.algo {self.algo!r} must be sac or ppo")
+        algorithms = [f.name for f in fields(self) if is_dataclass(getattr(self, f.name))]
+        if self.algo not in algorithms:
+            raise ConfigError(f"learner.algo {self.algo!r} must be {' or '.join(algorithms)}")
         if self.reward not in ("env", "model"):
             raise ConfigError(f"learner.reward {self.reward!r} must be env or model")
         if self.relabel not in ("buffer", "sample"):

@@ -1,10 +1,13 @@
-"""The learner process: consumes trajectory chunks, trains SAC or PPO, publishes weights.
+"""The learner process: consumes trajectory chunks, trains an :class:`Algorithm`, publishes weights.
 
-Flow control. Chunks wait in a queue until the algorithm takes them: SAC inserts a chunk into its
-replay buffer only while the update-to-data ratio allows (updates >= utd * (steps -
-learning_starts)), so the ratio is held however fast the actors run; PPO takes chunks into its
-rollout batch. On ``flow/credits`` the learner grants each actor the chunk sequence numbers it may
-publish: at most ``window_chunks`` of an actor's chunks wait here, so memory stays bounded.
+The process shell (:class:`Learner`) owns the bus, flow control, reward labeling, evaluation,
+metrics and resuming; the algorithm (``ALGORITHMS[cfg.algo]``: learner/sac.py, learner/ppo.py) owns
+its training rules: what data it takes when, and when an update is due.
+
+Flow control. Chunks wait in a queue until the algorithm can take them (SAC: while its
+update-to-data ratio allows; PPO: always). On ``flow/credits`` the learner grants each actor the
+chunk sequence numbers it may publish: at most ``window_chunks`` of an actor's chunks wait here,
+so memory stays bounded.
 """
 
 from __future__ import annotations
@@ -14,19 +17,25 @@ import logging
 import os
 import time
 from pathlib import Path
+from typing import Callable, Protocol
 
 import gymnasium as gym
 import numpy as np
 import torch
+from tensordict import TensorDict
+from torchrl.data import ReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor
 
 from learner.config import LearnerConfig
+from learner.ppo import PPO
 from learner.rewards import RewardModelSource, relabel_buffer, relabel_stale
+from learner.sac import SAC
 from learner.transitions import chunk_to_transitions
 from pbrl import schema as S
 from pbrl import validate as V
 from pbrl.bus import CACHE_MODELS, Bus
-from pbrl.policy_nets import act, spec_for_env, to_message
+from pbrl.policy_nets import PolicySpec, act, to_message
 
 log = logging.getLogger(__name__)
 
@@ -60,31 +69,67 @@ def evaluate(policy, env_id: str, episodes: int, seed: int, reward_model=None) -
     return float(np.mean(returns)), (float(np.mean(predicted)) if predicted else None)
 
 
+class Algorithm(Protocol):
+    """What the learner shell needs of a training algorithm; the algorithm keeps its own rules.
+
+    A new algorithm is one file with a class like this, an entry in ``ALGORITHMS`` and its
+    hyperparameter section (named as the entry) in :class:`learner.config.LearnerConfig`; a new
+    kind of policy network also needs its builder in pbrl/policy_nets.py, which the actors share.
+    The shell loop: while ``can_take()``, each queued chunk that the algorithm ``accepts`` is
+    labeled with the run's reward and ``add``-ed (refused ones count as discarded steps); while
+    ``update_due()``, ``update`` runs, and every ``updates_per_version`` updates the policy goes
+    out as a new version.
+    """
+
+    spec: PolicySpec               # of ``policy``, sent with its weights
+    policy: ProbabilisticActor     # the network whose weights the actors act with
+    updates: int                   # progress: gradient updates (SAC), iterations (PPO)
+    updates_per_version: int       # updates between two published policy versions
+    buffer: ReplayBuffer | None    # stored transitions that a new reward model relabels; None: none
+
+    @classmethod
+    def build(cls, env: gym.Env, cfg: LearnerConfig) -> Algorithm:
+        """For ``env`` (a probe instance), from the learner's config and the algorithm's section."""
+
+    def can_take(self) -> bool:
+        """Whether the algorithm takes another chunk now."""
+
+    def accepts(self, transitions: TensorDict, policy_version: int) -> bool:
+        """Whether a chunk is fit to train on, the published policy being at ``policy_version``."""
+
+    def add(self, transitions: TensorDict) -> None:
+        """Take a chunk's transitions [T], labeled."""
+
+    def update_due(self) -> bool:
+        """Whether the data taken asks for an update now."""
+
+    def update(self, relabel: Callable[[TensorDict], TensorDict] | None = None) -> dict[str, float]:
+        """One update; ``relabel(batch)`` brings stale rewards of sampled stored transitions up to
+        date first. Returns the losses to report."""
+
+    def resumed(self, warmup_updates: int) -> None:
+        """A resumed run's logged transitions were added (into ``buffer``, if any): set the
+        progress accounting so that ``warmup_updates`` updates are due at once."""
+
+
+ALGORITHMS: dict[str, type[Algorithm]] = {"sac": SAC, "ppo": PPO}
+
+
 class Learner:
     def __init__(self, bus: Bus, cfg: LearnerConfig):
         self.bus = bus
         self.cfg = cfg
         torch.set_num_threads(cfg.torch_threads)
         probe = gym.make(cfg.env)
-        hidden = cfg.sac.hidden if cfg.algo == "sac" else cfg.ppo.hidden
-        self.spec = spec_for_env(probe, cfg.algo, hidden)
+        self.algo: Algorithm = ALGORITHMS[cfg.algo].build(probe, cfg)
         self.env_spec = V.EnvSpec.of_env(probe)
         probe.close()
-        if cfg.algo == "sac":
-            from learner.sac import SAC
-
-            self.algo = SAC(self.spec, cfg.sac, cfg.seed)
-        else:
-            from learner.ppo import PPO
-
-            self.algo = PPO(self.spec, cfg.ppo, cfg.seed, cfg.total_env_steps)
         self.rewards = RewardModelSource(bus, self.env_spec) if cfg.reward == "model" else None
         self.relabeled = 0              # transitions relabeled by newer reward models
         self.version = 0
-        self.env_steps = 0              # steps taken into training (buffer or rollout)
-        self.discarded_steps = 0        # PPO: steps acted by a too old policy
+        self.env_steps = 0              # steps taken from the queue, discarded ones included
+        self.discarded_steps = 0        # steps the algorithm refused (PPO: acted by a too old policy)
         self.pending: collections.deque = collections.deque()
-        self.rollout: list = []
         self.last_seq: dict[tuple[str, int], int] = {}       # per actor: last chunk received
         self.waiting: dict[tuple[str, int], int] = collections.defaultdict(int)  # chunks pending
         self.lags: collections.deque = collections.deque(maxlen=64)
@@ -109,7 +154,7 @@ class Learner:
     # -- bus
 
     def weights_message(self) -> S.PolicyWeights:
-        return to_message(self.algo.policy, self.spec, self.version,
+        return to_message(self.algo.policy, self.algo.spec, self.version,
                           learner_step=self.updates, env_steps=self.env_steps)
 
     def publish_weights(self) -> None:
@@ -118,7 +163,7 @@ class Learner:
 
     @property
     def updates(self) -> int:
-        return self.algo.updates if self.cfg.algo == "sac" else self.algo.iterations
+        return self.algo.updates
 
     def serve_queries(self) -> None:
         while (query := self._latest.get(timeout=0)) is not None:
@@ -178,16 +223,13 @@ class Learner:
     def _take(self) -> None:
         """Move pending chunks into training as far as the algorithm allows."""
         while self.pending:
-            key, env_index, td = self.pending[0]
-            if self.cfg.algo == "sac":
-                if self._owes_updates():
-                    break  # the UTD ratio wants more updates before more data
+            if not self.algo.can_take():
+                break
+            key, env_index, td = self.pending.popleft()
+            if self.algo.accepts(td, self.version):
                 self.algo.add(self._labeled(td))
-            elif int(td["policy_version"].min()) < self.version - self.cfg.ppo.max_policy_lag:
-                self.discarded_steps += td.shape[0]
             else:
-                self.rollout.append(self._labeled(td))
-            self.pending.popleft()
+                self.discarded_steps += td.shape[0]
             self._track_returns(key, env_index, td)
             acted = td["policy_version"][td["policy_version"] >= 0]
             if acted.numel():
@@ -205,7 +247,7 @@ class Learner:
         """A new reward-model version: PEBBLE relabels the whole replay buffer with it."""
         if self.rewards is None or not self.rewards.poll():
             return
-        if self.cfg.algo == "sac" and self.cfg.relabel == "buffer":
+        if self.algo.buffer is not None and self.cfg.relabel == "buffer":
             started = time.monotonic()
             n = relabel_buffer(self.algo.buffer, self.rewards)
             self.relabeled += n
@@ -213,22 +255,14 @@ class Learner:
                      self.rewards.model.version, time.monotonic() - started)
 
     def _train(self) -> bool:
-        if self.cfg.algo == "sac":
-            if not self._owes_updates():
-                return False
-            lazy = self.rewards is not None and self.cfg.relabel == "sample"
-            self.last_losses = self.algo.update(
-                (lambda batch: relabel_stale(batch, self.rewards)) if lazy else None)
-            if self.algo.updates - self._updates_at_publish >= self.cfg.publish_every_updates:
-                self.version += 1
-                self.publish_weights()
-            return True
-        if sum(td.shape[0] for td in self.rollout) < self.cfg.ppo.rollout_steps:
+        if not self.algo.update_due():
             return False
-        self.last_losses = self.algo.update(self.rollout)
-        self.rollout = []
-        self.version += 1
-        self.publish_weights()
+        lazy = self.rewards is not None and self.cfg.relabel == "sample"
+        self.last_losses = self.algo.update(
+            (lambda batch: relabel_stale(batch, self.rewards)) if lazy else None)
+        if self.updates - self._updates_at_publish >= self.algo.updates_per_version:
+            self.version += 1
+            self.publish_weights()
         return True
 
     def metrics(self, updates_per_s: float | None = None, steps_per_s: float | None = None) -> None:
@@ -274,9 +308,9 @@ class Learner:
             self.evaluate_now()
 
     def resume(self, path: str) -> None:
-        """Continue a run from its log: the last published policy weights, and (SAC) every logged
-        transition in the replay buffer, labeled by the current reward model. The critics start
-        fresh: the UTD accounting is set so that ``resume_warmup_updates`` are owed at once."""
+        """Continue a run from its log: the last published policy weights, and (an algorithm with
+        a replay buffer) every logged transition in the buffer, labeled by the current reward
+        model; the algorithm then owes ``resume_warmup_updates`` at once."""
         from pbrl.logfile import LogReader
         from pbrl.policy_nets import from_message
 
@@ -294,19 +328,17 @@ class Learner:
                     continue
                 td = chunk_to_transitions(m.msg, m.topic)
                 steps += td.shape[0]
-                if self.cfg.algo == "sac":
+                if self.algo.buffer is not None:
                     self.algo.add(self._labeled(td))
         if last is not None:
             from_message(last, self.algo.policy)
             self.version = int(last.version)
         self.env_steps = steps
         self.next_eval = steps
-        if self.cfg.algo == "sac":
-            sac = self.cfg.sac
-            owed = sac.utd_ratio * max(0, steps - sac.learning_starts)
-            self.algo.updates = int(max(0, owed - self.cfg.resume_warmup_updates))
+        self.algo.resumed(self.cfg.resume_warmup_updates)
+        buffer = self.algo.buffer
         log.info("resumed from %s: policy version %d, %d logged env steps%s", path, self.version, steps,
-                 f", {len(self.algo)} transitions in the buffer" if self.cfg.algo == "sac" else "")
+                 f", {len(buffer)} transitions in the buffer" if buffer is not None else "")
 
     def run(self, stop) -> None:
         if self.cfg.resume_from:
@@ -324,7 +356,7 @@ class Learner:
                 self.receive(wait_s=0.01)  # idle: wait for data instead of spinning
             self.maybe_evaluate()
             done = bool(self.cfg.total_env_steps) and self.env_steps >= self.cfg.total_env_steps \
-                and not self._owes_updates()
+                and not self.algo.update_due()
             now = time.monotonic()
             if now - last_t >= self.cfg.metrics_interval_s:
                 self.metrics((self.updates - last_updates) / (now - last_t),
@@ -349,11 +381,3 @@ class Learner:
         tmp.write_bytes(S.encode(self.weights_message()))
         os.replace(tmp, target)
         log.info("final weights (version %d) in %s", self.version, target)
-
-    def _owes_updates(self) -> bool:
-        """SAC: fewer updates done than the UTD ratio asks for the steps in the buffer."""
-        if self.cfg.algo != "sac":
-            return False
-        sac = self.cfg.sac
-        return self.env_steps >= sac.learning_starts and \
-            self.algo.updates < sac.utd_ratio * (self.env_steps - sac.learning_starts)

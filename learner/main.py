@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 
 from learner.config import LearnerConfig
-from learner.learner import Learner
+from learner.learner import ALGORITHMS, Learner
 from pbrl.bus import Bus, BusClosed
 from pbrl.config import bus_config_from_args
 from pbrl.process import StopSignal, role_config, role_parser
@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 def main(argv: list[str]) -> int:
     parser = role_parser("learner", __doc__)
-    parser.add_argument("--algo", choices=("sac", "ppo"))
+    parser.add_argument("--algo", choices=sorted(ALGORITHMS))
     parser.add_argument("--env", help="gymnasium environment id (default HalfCheetah-v5)")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--total-env-steps", type=int, help="stop after this many env steps")

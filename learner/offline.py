@@ -23,7 +23,7 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import CQLLoss, IQLLoss, SoftUpdate
 
 from learner.learner import evaluate
-from learner.rewards import RELABEL_BATCH
+from learner.rewards import label_with
 from learner.sac import build_qvalue
 from learner.transitions import chunk_to_transitions
 from pbrl.logfile import LogError, LogReader
@@ -66,16 +66,6 @@ def logged_transitions(path: str) -> tuple[TensorDict, str]:
     return torch.cat(parts), env_id
 
 
-def relabel(td: TensorDict, model) -> None:
-    """next.reward of every transition from a reward ensemble (its normalised mean)."""
-    out = []
-    with torch.no_grad():
-        for start in range(0, td.shape[0], RELABEL_BATCH):
-            part = td[start:start + RELABEL_BATCH]
-            out.append(model.predict(part["observation"], None if model.state_only else part["action"])[1])
-    td["next", "reward"] = torch.cat(out).unsqueeze(-1)
-
-
 def _loss(cfg: OfflinePolicyConfig, spec, policy):
     qvalue = build_qvalue(spec, cfg.hidden)
     if cfg.algo == "iql":
@@ -95,7 +85,7 @@ def train(path: str, cfg: OfflinePolicyConfig, reward_model=None) -> dict:
     torch.manual_seed(cfg.seed)
     data, env_id = logged_transitions(path)
     if reward_model is not None:
-        relabel(data, reward_model)
+        label_with(reward_model, data)
     env = gym.make(env_id)
     spec = spec_for_env(env, "sac", cfg.hidden)
     if spec.discrete:
@@ -143,3 +133,42 @@ def random_return(env: gym.Env, episodes: int, seed: int) -> float:
             done = term or trunc
         returns.append(total)
     return float(np.mean(returns))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from pbrl.config import from_dict, parse_overrides
+    from pbrl.policy_nets import to_message
+    from pbrl.schema import encode
+
+    p = argparse.ArgumentParser(prog="pbrl offline policy", description=__doc__)
+    p.add_argument("file", help="a run folder or its log file (all segments are read)")
+    p.add_argument("--algo", choices=("iql", "cql"))
+    p.add_argument("--updates", type=int, help="gradient updates (default 20000)")
+    p.add_argument("--reward", choices=("model", "env"), default="model",
+                   help="model: relabel with the reward model refit from the log (default); env: the env reward")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a key: hidden, batch_size, lr, expectile, temperature, cql_alpha, ...")
+    p.add_argument("--out", help="write the policy (PolicyWeights) to this file")
+    args = p.parse_args(argv)
+    values = parse_overrides(args.set)
+    values.update({k: v for k, v in (("algo", args.algo), ("updates", args.updates)) if v is not None})
+    cfg = from_dict(OfflinePolicyConfig, values, "offline policy")
+    model = None
+    if args.reward == "model":
+        from reward_service.offline import refit, service_config
+
+        fitted = refit(args.file, service_config(args.file, {}))
+        print("\n".join(fitted.lines()))
+        model = fitted.model
+    result = train(args.file, cfg, model)
+    print(f"{cfg.algo} on {result['transitions']:,} logged transitions of {result['env']} "
+          f"({'refit reward model' if model else 'env reward'}), {cfg.updates:,} updates in "
+          f"{result['train_seconds']} s: eval return {result['eval_return']:.1f} "
+          f"(random policy {result['random_return']:.1f})")
+    if args.out:
+        with open(args.out, "wb") as f:
+            f.write(encode(to_message(result["policy"], result["spec"], 1)))
+        print(f"policy written to {args.out}")
+    return 0

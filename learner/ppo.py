@@ -1,11 +1,15 @@
 """PPO with torchrl's ClipPPOLoss and GAE on on-policy batches of chunks.
 
-A batch is a stack of chunks [C, T]: each chunk is a contiguous piece of one environment whose
+A rollout is a stack of chunks [C, T]: each chunk is a contiguous piece of one environment whose
 last step carries its next observation, so GAE runs per chunk along the time dimension and
-bootstraps from the critic at chunk ends and truncations."""
+bootstraps from the critic at chunk ends and truncations. Chunks go into the rollout as they come;
+once it holds ``rollout_steps`` env steps, one iteration trains on all of it. A chunk acted by a
+policy more than ``max_policy_lag`` versions old is refused: too far off-policy for the clipped
+objective."""
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -14,8 +18,8 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from learner.config import PPOConfig
-from pbrl.policy_nets import PolicySpec, build_policy
+from learner.config import LearnerConfig, PPOConfig
+from pbrl.policy_nets import PolicySpec, build_policy, spec_for_env
 
 
 def build_critic(spec: PolicySpec, hidden: list[int]) -> ValueOperator:
@@ -24,9 +28,15 @@ def build_critic(spec: PolicySpec, hidden: list[int]) -> ValueOperator:
 
 
 class PPO:
+    """An on-policy :class:`learner.learner.Algorithm`."""
+
+    updates_per_version = 1  # every iteration's policy goes out: the next rollout must be acted by it
+    buffer = None            # no stored transitions: a rollout is labeled as it comes, trained on once
+
     def __init__(self, spec: PolicySpec, cfg: PPOConfig, seed: int, total_env_steps: int):
         torch.manual_seed(seed)
         self.cfg = cfg
+        self.spec = spec
         self.rng = np.random.default_rng(seed)
         self.policy = build_policy(spec)
         self.critic = build_critic(spec, cfg.hidden)
@@ -37,16 +47,38 @@ class PPO:
                        average_gae=False)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, eps=1e-5)
         self.total_updates = max(1, total_env_steps // cfg.rollout_steps) if total_env_steps else 0
-        self.iterations = 0
+        self.updates = 0  # iterations
+        self.rollout: list[TensorDict] = []
 
-    def update(self, chunks: list[TensorDict]) -> dict[str, float]:
-        """One PPO iteration on a list of chunk transition dicts of equal length T."""
-        batch = torch.stack(chunks)  # [C, T]
+    @classmethod
+    def build(cls, env: gym.Env, cfg: LearnerConfig) -> "PPO":
+        return cls(spec_for_env(env, "ppo", cfg.ppo.hidden), cfg.ppo, cfg.seed, cfg.total_env_steps)
+
+    def can_take(self) -> bool:
+        return True
+
+    def accepts(self, transitions: TensorDict, policy_version: int) -> bool:
+        return int(transitions["policy_version"].min()) >= policy_version - self.cfg.max_policy_lag
+
+    def add(self, transitions: TensorDict) -> None:
+        self.rollout.append(transitions)
+
+    def update_due(self) -> bool:
+        return sum(td.shape[0] for td in self.rollout) >= self.cfg.rollout_steps
+
+    def resumed(self, warmup_updates: int) -> None:
+        """Nothing to restore: the resumed policy acts the next rollout."""
+
+    def update(self, relabel=None) -> dict[str, float]:
+        """One PPO iteration on the rollout (chunks of equal length T). ``relabel`` is not used: the
+        rollout's rewards come from the reward model of a moment ago."""
+        batch = torch.stack(self.rollout)  # [C, T]
+        self.rollout = []
         with torch.no_grad():
             self.gae(batch)
         flat = batch.reshape(-1)
         if self.cfg.anneal_lr and self.total_updates:
-            frac = max(0.0, 1.0 - self.iterations / self.total_updates)
+            frac = max(0.0, 1.0 - self.updates / self.total_updates)
             for group in self.optim.param_groups:
                 group["lr"] = frac * self.cfg.lr
         n = flat.shape[0]
@@ -67,5 +99,5 @@ class PPO:
                 if "loss_entropy" in out.keys():
                     stats["loss/entropy"] += out["loss_entropy"].item()
                 steps += 1
-        self.iterations += 1
+        self.updates += 1
         return {k: v / max(steps, 1) for k, v in stats.items()}

@@ -75,14 +75,19 @@ class RewardModelSource:
             td["next", "reward"] = torch.zeros_like(td["next", "reward"])
             td["reward_version"] = torch.zeros_like(td["reward_version"])
             return td
-        rewards = []
-        for start in range(0, td.shape[0], RELABEL_BATCH):
-            part = td[start:start + RELABEL_BATCH]
-            act = None if self.model.state_only else part["action"]
-            rewards.append(self.model.predict(part["observation"], act)[1])
-        td["next", "reward"] = torch.cat(rewards).unsqueeze(-1).to(td["next", "reward"].dtype)
+        label_with(self.model, td)
         td["reward_version"] = torch.full_like(td["reward_version"], self.version)
         return td
+
+
+def label_with(model: RewardEnsemble, td: TensorDict) -> TensorDict:
+    """Set next.reward of transitions [N] to the model's reward (its normalised ensemble mean)."""
+    rewards = []
+    for start in range(0, td.shape[0], RELABEL_BATCH):
+        part = td[start:start + RELABEL_BATCH]
+        rewards.append(model.predict(part["observation"], None if model.state_only else part["action"])[1])
+    td["next", "reward"] = torch.cat(rewards).unsqueeze(-1).to(td["next", "reward"].dtype)
+    return td
 
 
 def relabel_buffer(buffer, source: RewardModelSource) -> int:

@@ -1,7 +1,13 @@
-"""SAC (twin Q, learned temperature, target critics) with torchrl's SACLoss on a replay buffer."""
+"""SAC (twin Q, learned temperature, target critics) with torchrl's SACLoss on a replay buffer.
+
+The update-to-data ratio is SAC's own rule: once ``learning_starts`` env steps are in the buffer,
+SAC owes ``utd_ratio`` gradient updates per env step and takes no more data while it owes any, so
+the ratio holds however fast the actors run.
+"""
 
 from __future__ import annotations
 
+import gymnasium as gym
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -10,8 +16,8 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
-from learner.config import SACConfig
-from pbrl.policy_nets import PolicySpec, build_policy
+from learner.config import LearnerConfig, SACConfig
+from pbrl.policy_nets import PolicySpec, build_policy, spec_for_env
 
 
 def build_qvalue(spec: PolicySpec, hidden: list[int]) -> ValueOperator:
@@ -21,9 +27,13 @@ def build_qvalue(spec: PolicySpec, hidden: list[int]) -> ValueOperator:
 
 
 class SAC:
-    def __init__(self, spec: PolicySpec, cfg: SACConfig, seed: int):
+    """An off-policy :class:`learner.learner.Algorithm`."""
+
+    def __init__(self, spec: PolicySpec, cfg: SACConfig, seed: int,
+                 updates_per_version: int = LearnerConfig.publish_every_updates):
         torch.manual_seed(seed)
         self.cfg = cfg
+        self.spec = spec
         self.policy = build_policy(spec)
         self.loss = SACLoss(
             self.policy, build_qvalue(spec, cfg.hidden), num_qvalue_nets=2, loss_function="l2",
@@ -42,12 +52,34 @@ class SAC:
                                    sampler=RandomSampler(), batch_size=cfg.batch_size,
                                    generator=generator)
         self.updates = 0
+        self.updates_per_version = updates_per_version
+        self.env_steps = 0  # every step added, also those the buffer's capacity has dropped since
+
+    @classmethod
+    def build(cls, env: gym.Env, cfg: LearnerConfig) -> "SAC":
+        return cls(spec_for_env(env, "sac", cfg.sac.hidden), cfg.sac, cfg.seed, cfg.publish_every_updates)
+
+    def _owed_updates(self) -> float:
+        return self.cfg.utd_ratio * max(0, self.env_steps - self.cfg.learning_starts)
+
+    def update_due(self) -> bool:
+        """Fewer updates done than the UTD ratio asks for the steps taken."""
+        return self.env_steps >= self.cfg.learning_starts and self.updates < self._owed_updates()
+
+    def can_take(self) -> bool:
+        return not self.update_due()
+
+    def accepts(self, transitions: TensorDict, policy_version: int) -> bool:
+        return True  # off-policy: whichever policy acted
 
     def add(self, transitions: TensorDict) -> None:
         self.buffer.extend(transitions.exclude("action_log_prob"))
+        self.env_steps += transitions.shape[0]
 
-    def __len__(self) -> int:
-        return len(self.buffer)
+    def resumed(self, warmup_updates: int) -> None:
+        """The buffer holds a resumed run's transitions but the critics start fresh: count the
+        updates as done but for ``warmup_updates``, which are owed at once."""
+        self.updates = int(max(0, self._owed_updates() - warmup_updates))
 
     def update(self, relabel=None) -> dict[str, float]:
         """One gradient step; ``relabel(batch)`` may rewrite the sampled rewards first."""

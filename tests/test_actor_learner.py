@@ -127,8 +127,12 @@ def test_backpressure_bounds_the_learners_queue_and_holds_the_utd_ratio(procs, r
         actor(procs, router, run_id, "--env", "Pendulum-v1", "--seed-steps", "256",
               "--set", "metrics_interval_s=0.5")
         seen = {"learner": [], "actor-0": []}
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(seen["learner"]) < 40:
+        deadline = time.monotonic() + 120   # a loaded machine starts the learner slowly
+
+        def past_warmup() -> int:
+            return sum(m.get("env_steps", 0) > 512 for m in seen["learner"])
+
+        while time.monotonic() < deadline and (len(seen["learner"]) < 40 or past_warmup() < 10):
             got = metrics.get(timeout=1.0)
             if got is not None:
                 seen.setdefault(got.key.rsplit("/", 1)[1], []).append(dict(got.msg.values))
