@@ -36,6 +36,19 @@ def _tensor(x) -> Tensor:
     return torch.as_tensor(x)
 
 
+def flat_inputs(obs, act, state_only: bool, lead: int = 1) -> Tensor:
+    """Net inputs [*lead_shape, D] float32: each step's obs, then (unless ``state_only``) its action,
+    flattened after the ``lead`` leading dims. No size checks: :meth:`RewardEnsemble.inputs` checks
+    against a model, this serves data that has none yet (labelled pairs, candidate features)."""
+    o = _tensor(obs)
+    lead_shape = o.shape[:lead]
+    o = o.reshape(*lead_shape, math.prod(o.shape[lead:])).to(torch.float32)
+    if state_only:
+        return o
+    a = _tensor(act)
+    return torch.cat([o, a.reshape(*lead_shape, math.prod(a.shape[lead:])).to(torch.float32)], dim=-1)
+
+
 class RewardEnsemble(nn.Module):
     """K independent MLP reward nets evaluated together.
 
@@ -104,22 +117,21 @@ class RewardEnsemble(nn.Module):
         if o.dim() < lead:
             raise ValueError(f"obs has shape {list(o.shape)}: expected {lead} batch dim(s) then the observation")
         lead_shape, step_shape = o.shape[:lead], list(o.shape[lead:])
-        o = o.reshape(*lead_shape, math.prod(step_shape)).to(torch.float32)
-        if o.shape[-1] != self.obs_dim:
-            raise ValueError(f"observation size {o.shape[-1]} (shape {step_shape}) "
+        if math.prod(step_shape) != self.obs_dim:
+            raise ValueError(f"observation size {math.prod(step_shape)} (shape {step_shape}) "
                              f"does not match this reward model's obs_dim {self.obs_dim}")
         if self.state_only:
-            return o
+            return flat_inputs(o, None, True, lead)
         a = None if act is None else _tensor(act)
         if a is None or (a.numel() == 0 and o.numel() > 0):
             raise ValueError(f"this reward model is r̂(s,a): send actions [batch, {self.act_dim}] with the observations")
         if tuple(a.shape[:lead]) != tuple(lead_shape):
             raise ValueError(f"actions have batch shape {list(a.shape[:lead])} but observations "
                              f"{list(lead_shape)}: send one action per observation")
-        a = a.reshape(*lead_shape, math.prod(a.shape[lead:])).to(torch.float32)
-        if a.shape[-1] != self.act_dim:
-            raise ValueError(f"action size {a.shape[-1]} does not match this reward model's act_dim {self.act_dim}")
-        return torch.cat([o, a], dim=-1)
+        if math.prod(a.shape[lead:]) != self.act_dim:
+            raise ValueError(f"action size {math.prod(a.shape[lead:])} does not match this reward model's "
+                             f"act_dim {self.act_dim}")
+        return flat_inputs(o, a, False, lead)
 
     def raw(self, x: Tensor) -> Tensor:
         """Unnormalised rewards. x: [M, input_dim] (every member sees the same inputs) or

@@ -9,9 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from pbrl.config import ConfigError
+from reward_service.acquisition import NAMES as ACQUISITIONS
 
-ACQUISITIONS = ("uniform", "disagreement", "entropy", "bald", "variation_ratio", "kcenter",
-                "near_on_policy")
 RETRAIN_MODES = ("scratch", "finetune")
 SHORT_TAILS = ("drop", "pad")
 

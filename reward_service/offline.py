@@ -2,8 +2,9 @@
 
 The log holds every issued query (``queries/issued``, both segments), every label (``labels/*``)
 and the service's acks (``acks/*``); a label counts when it was accepted. With a scripted teacher
-(``--teacher mistake --set epsilon=0.1``) every logged query is relabeled by that teacher first: a
-what-if on label noise without rerunning the environment. The fit uses the run's own
+(``--teacher mistake --eps 0.1``) the labeler answers every logged query first
+(labeler.offline.relabel_log) and the fit takes its answers: a what-if on label noise without
+rerunning the environment. The fit uses the run's own
 ``reward_service`` settings (from the log's config) unless --set overrides them, and the same
 held-out split by query id, so the online model's last version is scored on the same held-out
 labels for comparison; as the held-out set of a small run is small, both models are also scored on
@@ -13,16 +14,17 @@ reward is taken over logged steps.
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from labeler.teachers import LabelerConfig, Teacher
+from pbrl.config import from_dict, merge, parse_overrides
 from pbrl.logfile import LogError, LogReader
 from pbrl.reward_nets import RewardEnsemble
-from pbrl.schema import PreferenceQuery, label_value, unpack
+from pbrl.schema import PreferenceQuery, encode, label_value, unpack
 from reward_service.config import RewardServiceConfig
 from reward_service.training import (
     LabelSet,
@@ -30,7 +32,7 @@ from reward_service.training import (
     fit,
     preference_logits,
     segment_inputs,
-    set_normaliser,
+    set_output_normaliser,
 )
 
 
@@ -153,21 +155,16 @@ def _accuracy(model: RewardEnsemble | None, left, right, y) -> float:
     return float(((logits.mean(0) > 0).numpy() == (y[decided] > 0.5)).mean())
 
 
-def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = None) -> OfflineReward:
+def refit(path: str, cfg: RewardServiceConfig, relabeled: dict[str, int] | None = None) -> OfflineReward:
+    """Fit the ensemble on the log's accepted labels, or on ``relabeled`` (query id -> Choice, a
+    teacher's answers to the logged queries) where given."""
     logged = read_labels(path)
     rng = np.random.default_rng(cfg.seed)
     choices = dict(logged.choices)
-    relabeled = changed = 0
-    if teacher is not None:
-        judge = Teacher(teacher)
-        try:
-            for qid, query in logged.queries.items():
-                choice = judge.label(query)
-                relabeled += 1
-                changed += qid in logged.choices and choice != logged.choices[qid]
-                choices[qid] = choice
-        finally:
-            judge.close()
+    changed = 0
+    for qid, choice in (relabeled or {}).items():
+        changed += qid in logged.choices and choice != logged.choices[qid]
+        choices[qid] = choice
 
     def label_set(answers: dict[str, int]) -> LabelSet:
         out = LabelSet(cfg.state_only, cfg.heldout_fraction)
@@ -190,7 +187,7 @@ def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = N
     result = fit(template, data, cfg, rng)
     obs, act, env_reward = logged_steps(path, cfg.norm_samples, rng)
     inputs = result.model.inputs(obs, None if cfg.state_only else act)
-    set_normaliser(result.model, inputs)
+    set_output_normaliser(result.model, inputs)
 
     def env_corr(model: RewardEnsemble | None) -> float:
         if model is None:
@@ -200,7 +197,7 @@ def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = N
         return agreement(predicted, env_reward)
 
     # held-out accuracy is against the logged answers, also when a teacher relabeled the training set
-    truth = data if teacher is None else label_set(logged.choices).pair_data(cfg.max_labels)
+    truth = data if relabeled is None else label_set(logged.choices).pair_data(cfg.max_labels)
     held = truth.heldout
     left, right, y = truth.left[held], truth.right[held], truth.y[held]
     segments = logged_segments(logged.queries.values())
@@ -212,15 +209,42 @@ def refit(path: str, cfg: RewardServiceConfig, teacher: LabelerConfig | None = N
         env_agreement=env_corr(result.model), online_env_agreement=env_corr(logged.online),
         judged_accuracy=judged_accuracy(result.model, segments, pairs),
         online_judged_accuracy=judged_accuracy(logged.online, segments, pairs),
-        relabeled=relabeled, changed=changed)
+        relabeled=len(relabeled or {}), changed=changed)
 
 
 def service_config(path: str, overrides: dict) -> RewardServiceConfig:
     """The run's reward_service section (from its log's config) with --set overrides."""
-    from pbrl.config import from_dict, merge
-
     with LogReader(path) as log:
         log_config = log.summary().config or {}
     return from_dict(RewardServiceConfig, merge(log_config.get("reward_service") or {}, overrides),
                      "reward_service")
 
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="pbrl offline reward",
+                                description="Refit the reward ensemble from the logged labels.")
+    p.add_argument("file", help="a run folder or its log file (all segments are read)")
+    p.add_argument("--teacher", help="relabel every logged query with this scripted teacher first")
+    p.add_argument("--eps", type=float, help="the mistake teacher's error rate (labeler epsilon)")
+    p.add_argument("--seed", type=int, default=0, help="the teacher's seed")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a reward_service key of the run's config, e.g. epochs=100")
+    p.add_argument("--out", help="write the refit model (RewardModelSnapshot) to this file")
+    args = p.parse_args(argv)
+    cfg = service_config(args.file, parse_overrides(args.set))
+    relabeled = None
+    if args.teacher:
+        from labeler.config import LabelerConfig
+        from labeler.offline import relabel_log
+
+        values = {"teacher": args.teacher, "seed": args.seed}
+        if args.eps is not None:
+            values["epsilon"] = args.eps
+        relabeled = relabel_log(args.file, from_dict(LabelerConfig, values, "labeler"))
+    result = refit(args.file, cfg, relabeled)
+    print("\n".join(result.lines()))
+    if args.out:
+        with open(args.out, "wb") as f:
+            f.write(encode(result.model.to_snapshot()))
+        print(f"refit model written to {args.out}")
+    return 0

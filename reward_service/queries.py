@@ -28,6 +28,15 @@ class Lease:
     expires_ns: int
 
 
+@dataclass
+class Answer:
+    """What became of a label: ``refusal`` says why it was refused ("" when accepted); ``trainable``
+    is the accepted (query, P[left ≻ right]), None for a refusal or a skip."""
+
+    refusal: str = ""
+    trainable: tuple[PreferenceQuery, float] | None = None
+
+
 def _sequence_number(query_id: str) -> int:
     """n of an id ``q<n>`` made by :meth:`QueryBook.next_ids`; -1 for any other id."""
     digits = query_id[1:]
@@ -128,18 +137,23 @@ class QueryBook:
 
     # ------------------------------------------------------------------ answers
 
-    def answer(self, label: Label, labeler: str) -> str:
-        """Accept ``label`` from ``labeler`` (durably) and return "", or return why it is refused."""
+    def answer(self, label: Label, labeler: str) -> Answer:
+        """Accept ``label`` from ``labeler`` (durably; an empty ``label.labeler_id`` becomes
+        ``labeler``), or refuse it with the reason."""
         reason = self._refusal(label, labeler)
         if reason:
             self.refused += 1
-            return reason
+            return Answer(refusal=reason)
+        if not label.labeler_id:
+            label.labeler_id = labeler
         self.store.append([(LABEL, encode(label))], sync=True)
-        self._close(label)
-        return ""
+        return Answer(trainable=self._close(label))
 
     def _refusal(self, label: Label, labeler: str) -> str:
         qid = label.query_id
+        if label.labeler_id and label.labeler_id != labeler:
+            return (f"labeler_id {label.labeler_id!r} does not match the topic labels/{labeler}: "
+                    "publish on labels/<your labeler_id>")
         if qid in self.closed:
             return f"duplicate: query {qid} was already answered ({self.closed[qid]}); each query is accepted once"
         if qid not in self.pending:
@@ -159,7 +173,8 @@ class QueryBook:
             return f"query {qid} is leased to {lease.labeler}, not {labeler} (your lease expired)"
         return ""
 
-    def _close(self, label: Label) -> None:
+    def _close(self, label: Label) -> tuple[PreferenceQuery, float] | None:
+        """Close the label's query; the trainable (query, value) it adds, None for a skip."""
         q = self.pending.pop(label.query_id)
         self.leases.pop(label.query_id, None)
         self.answered += 1
@@ -167,9 +182,10 @@ class QueryBook:
         if value is None:
             self.skipped += 1
             self.closed[label.query_id] = f"skipped by {label.labeler_id}"
-        else:
-            self.closed[label.query_id] = f"{Choice.Name(label.choice)} by {label.labeler_id}"
-            self.labeled.append((q, value))
+            return None
+        self.closed[label.query_id] = f"{Choice.Name(label.choice)} by {label.labeler_id}"
+        self.labeled.append((q, value))
+        return q, value
 
 
 class LabelBudget:

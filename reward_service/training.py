@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import copy
 import math
+import queue
+import threading
 import time
 import zlib
 from dataclasses import dataclass
@@ -18,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.reward_nets import RewardEnsemble, flat_inputs
 from pbrl.schema import PreferenceQuery, unpack
 from reward_service.config import RewardServiceConfig
 
@@ -39,11 +41,7 @@ class PairData:
 
 def segment_inputs(obs: np.ndarray, act: np.ndarray, state_only: bool) -> np.ndarray:
     """Net inputs [n, H, D] float32 of segments: obs [n, H, *obs_shape], act [n, H, *act_shape]."""
-    n, steps = obs.shape[:2]
-    o = obs.reshape(n, steps, -1).astype(np.float32)
-    if state_only:
-        return o
-    return np.concatenate([o, act.reshape(n, steps, -1).astype(np.float32)], axis=-1)
+    return flat_inputs(obs, act, state_only, lead=2).numpy()
 
 
 def is_heldout(query_id: str, fraction: float) -> bool:
@@ -203,7 +201,7 @@ def fit(model: RewardEnsemble, data: PairData, cfg: RewardServiceConfig, rng: np
     return FitResult(net, epoch, train_loss, train_acc, held_acc, held_loss, time.perf_counter() - started)
 
 
-def set_normaliser(model: RewardEnsemble, inputs: torch.Tensor) -> None:
+def set_output_normaliser(model: RewardEnsemble, inputs: torch.Tensor) -> None:
     """Zero mean, unit std of the ensemble-mean raw reward over ``inputs`` [S, input_dim]."""
     with torch.no_grad():
         mean_reward = model.raw(inputs).mean(0)
@@ -217,3 +215,63 @@ def agreement(predicted: np.ndarray, env_reward: np.ndarray) -> float:
     if len(predicted) < 2 or np.std(predicted) < 1e-12 or np.std(env_reward) < 1e-12:
         return float("nan")
     return float(np.corrcoef(predicted, env_reward)[0, 1])
+
+
+@dataclass
+class Refit:
+    """A finished background fit: the fit, the agreement of its r̂ with the env reward on recent
+    steps, and how many trainable labels it was started with."""
+
+    fit: FitResult
+    env_agreement: float
+    labels_seen: int
+
+
+class BackgroundFit:
+    """At most one fit at a time, on a daemon thread, so serving never waits for training.
+
+    :meth:`start` one, poll :meth:`collect` from the service's loop; ``running`` stays True until
+    its result has been collected."""
+
+    def __init__(self, cfg: RewardServiceConfig):
+        self.cfg = cfg
+        self._thread: threading.Thread | None = None
+        self._results: queue.Queue = queue.Queue()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None
+
+    def start(self, template: RewardEnsemble, data: PairData, recent_inputs: np.ndarray,
+              env_reward: np.ndarray, seed: int, labels_seen: int) -> None:
+        """Fit ``template`` to ``data``, then normalise its output over ``recent_inputs`` [S, D]
+        and score it against their ``env_reward`` [S]."""
+        if self.running:
+            raise RuntimeError("a fit is already running: collect its result first")
+        self._thread = threading.Thread(
+            target=self._fit, args=(template, data, recent_inputs, env_reward, seed, labels_seen),
+            name="reward-fit", daemon=True)
+        self._thread.start()
+
+    def _fit(self, template, data, recent_inputs, env_reward, seed, labels_seen) -> None:
+        try:
+            result = fit(template, data, self.cfg, np.random.default_rng(seed))
+            inputs = torch.from_numpy(recent_inputs)
+            set_output_normaliser(result.model, inputs)
+            with torch.no_grad():
+                predicted = result.model.raw(inputs).mean(0).numpy()
+            self._results.put(Refit(result, agreement(predicted, env_reward), labels_seen))
+        except Exception as exc:  # handed to the service's thread, which decides what to do
+            self._results.put(exc)
+
+    def collect(self) -> Refit | None:
+        """The running fit's result once it is done (None before, or when none runs); raises what
+        the fit raised."""
+        try:
+            got = self._results.get_nowait()
+        except queue.Empty:
+            return None
+        self._thread = None
+        if isinstance(got, Exception):
+            raise got
+        return got

@@ -73,6 +73,73 @@ def test_kcenter_covers_clusters_and_skips_ones_already_labelled():
     assert sorted(cluster[picked]) == [0, 2]
 
 
+class _Pool:
+    """``draw_pairs`` of a pool of segments 0..size-1; records the episodes each draw asked for."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.episodes: list[int] = []
+
+    def draw_pairs(self, n, rng, episodes=0):
+        self.episodes.append(episodes)
+        if self.size < 2:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        left = rng.integers(0, self.size, n)
+        return left, (left + rng.integers(1, self.size, n)) % self.size
+
+
+def _disagree_about_segment_0(left, right):
+    """Four members, confident and split two against two on pairs with segment 0 on the left."""
+    split = np.where(left == 0, 0.49, 0.0)
+    return 0.5 + np.stack([split, split, -split, -split])
+
+
+def _no_features(_):
+    raise AssertionError("only kcenter asks for features")
+
+
+def _choose(name, pool, pair_probs=_disagree_about_segment_0, segment_features=_no_features,
+            labelled_pairs=_no_features, m=5):
+    return A.choose(name, m, pool, np.random.default_rng(0), oversampling=20, recent_episodes=3,
+                    pair_probs=pair_probs, segment_features=segment_features, labelled_pairs=labelled_pairs)
+
+
+def test_every_acquisition_name_is_a_valid_setting():
+    for name in A.NAMES:
+        assert RewardServiceConfig(acquisition=name).acquisition == name
+
+
+def test_choose_scores_candidates_with_the_model_and_falls_back_to_uniform_without_one():
+    pool = _Pool(10)
+    chosen = _choose("disagreement", pool)
+    assert chosen.name == "disagreement" and len(chosen.left) == 5
+    assert (chosen.left == 0).all() and (chosen.scores > 0.4).all() and (chosen.left != chosen.right).all()
+    blind = _choose("disagreement", pool, pair_probs=None)
+    assert blind.name == "uniform" and not (blind.left == 0).all() and (blind.scores == 0).all()
+    assert pool.episodes == [0, 0]
+
+
+def test_choose_draws_near_on_policy_candidates_from_the_last_episodes():
+    pool = _Pool(10)
+    assert _choose("near_on_policy", pool, pair_probs=None).name == "near_on_policy"
+    assert pool.episodes == [3]
+    assert _choose("near_on_policy", _Pool(1)) is None  # fewer than two segments there
+
+
+def test_choose_kcenter_covers_the_candidates_features_away_from_the_labelled_pairs():
+    features = np.array([[0.0], [0.0], [10.0], [10.0]])   # segment -> one feature; 0, 1 alike
+    asked = []
+
+    def labelled(limit):
+        asked.append(limit)
+        return np.array([[0.0, 0.0]])   # a labelled pair of two segments like 0 and 1
+
+    chosen = _choose("kcenter", _Pool(4), pair_probs=None, segment_features=lambda sids: features[sids],
+                     labelled_pairs=labelled, m=1)
+    assert chosen.name == "kcenter" and asked == [A.KCENTER_LABELLED_PAIRS]
+    assert features[chosen.left[0], 0] == 10 and features[chosen.right[0], 0] == 10
+
+
 OBS, ACT, H = 3, 1, 10
 
 

@@ -8,7 +8,7 @@ import pytest
 from pbrl import schema as S
 from pbrl.config import ConfigError
 from reward_service.config import RewardServiceConfig
-from reward_service.queries import LabelBudget, QueryBook
+from reward_service.queries import Answer, LabelBudget, QueryBook
 from reward_service.store import StateError, StateStore
 
 
@@ -52,9 +52,11 @@ def test_a_query_is_leased_to_one_labeler_and_returns_after_the_lease(tmp_path):
     assert book.queue_length == 2
     again = book.lease("lab-c", 10)
     assert again.query_id == "q0000000"
-    assert "leased to lab-c" in book.answer(label("q0000000", "lab-a"), "lab-a")
-    assert "expired" in book.answer(label("q0000001", "lab-b"), "lab-b")
-    assert book.answer(label("q0000000", "lab-c"), "lab-c") == ""
+    assert "leased to lab-c" in book.answer(label("q0000000", "lab-a"), "lab-a").refusal
+    assert "expired" in book.answer(label("q0000001", "lab-b"), "lab-b").refusal
+    accepted = book.answer(label("q0000000", "lab-c"), "lab-c")
+    query, value = accepted.trainable
+    assert accepted.refusal == "" and query.query_id == "q0000000" and value == 1.0
     assert book.answered == 1 and len(book.labeled) == 1 and book.labeled[0][1] == 1.0
 
 
@@ -63,15 +65,28 @@ def test_labels_are_accepted_once_skips_decline_and_unknown_ids_are_refused(tmp_
     book.add(queries(book, 3))
     for _ in range(3):
         book.lease("lab", 30)
-    assert book.answer(label("q0000000", "lab", S.Choice.EQUAL), "lab") == ""
+    assert book.answer(label("q0000000", "lab", S.Choice.EQUAL), "lab").refusal == ""
     assert book.labeled[-1][1] == 0.5
-    assert book.answer(label("q0000000", "lab"), "lab").startswith("duplicate: query q0000000 was already answered")
-    assert "unknown query id 'q9'" in book.answer(label("q9", "lab"), "lab")
-    assert "not an answer" in book.answer(label("q0000001", "lab", S.Choice.CHOICE_UNSPECIFIED), "lab")
-    assert "leased to lab, not other" in book.answer(label("q0000002", "other"), "other")
-    assert book.answer(label("q0000001", "lab", S.Choice.SKIP), "lab") == ""
+    duplicate = book.answer(label("q0000000", "lab"), "lab").refusal
+    assert duplicate.startswith("duplicate: query q0000000 was already answered")
+    assert "unknown query id 'q9'" in book.answer(label("q9", "lab"), "lab").refusal
+    assert "not an answer" in book.answer(label("q0000001", "lab", S.Choice.CHOICE_UNSPECIFIED), "lab").refusal
+    assert "leased to lab, not other" in book.answer(label("q0000002", "other"), "other").refusal
+    assert book.answer(label("q0000001", "lab", S.Choice.SKIP), "lab") == Answer()  # accepted, not trainable
     assert (book.answered, book.skipped, len(book.labeled), book.refused) == (2, 1, 1, 4)
     assert "q0000001" not in book.pending
+
+
+def test_a_label_names_the_labeler_of_its_topic(tmp_path):
+    book = QueryBook(StateStore(tmp_path), Clock())
+    book.add(queries(book, 2))
+    book.lease("lab", 30)
+    book.lease("lab", 30)
+    assert "does not match the topic labels/lab" in book.answer(label("q0000000", "other"), "lab").refusal
+    assert book.refused == 1 and "q0000000" in book.pending
+    unnamed = label("q0000000", "")
+    assert book.answer(unnamed, "lab").trainable is not None
+    assert unnamed.labeler_id == "lab" and book.closed["q0000000"] == "LEFT by lab"
 
 
 def test_the_journal_brings_back_labels_pending_queries_and_leases(tmp_path):
@@ -80,7 +95,7 @@ def test_the_journal_brings_back_labels_pending_queries_and_leases(tmp_path):
     book.add(queries(book, 3))
     book.lease("lab", 30)
     book.lease("lab", 30)
-    assert book.answer(label("q0000000", "lab"), "lab") == ""
+    assert book.answer(label("q0000000", "lab"), "lab").refusal == ""
     book.store.close()
     with open(tmp_path / "journal", "ab") as f:
         f.write(b"\x40\x00\x00\x00\x01garbage")  # a record torn by a kill mid-write
@@ -90,7 +105,7 @@ def test_the_journal_brings_back_labels_pending_queries_and_leases(tmp_path):
     assert list(again.pending) == ["q0000001", "q0000002"] and again.answered == 1
     assert again.labeled[0][0].query_id == "q0000000" and again.labeled[0][0].left.obs.shape == [5, 2]
     assert again.leases["q0000001"].labeler == "lab"
-    assert again.answer(label("q0000000", "lab"), "lab").startswith("duplicate")
+    assert again.answer(label("q0000000", "lab"), "lab").refusal.startswith("duplicate")
     assert again.next_ids(1) == ["q0000003"]
     with pytest.raises(StateError, match="in use by another reward service"):
         StateStore(tmp_path)

@@ -123,6 +123,21 @@ def client(router, run_id):
 
 
 @pytest.mark.timeout(90)
+@pytest.mark.parametrize("name", ["kcenter", "near_on_policy"])
+def test_kcenter_and_near_on_policy_choose_the_queries_before_and_after_a_model(procs, router, run_id, tmp_path,
+                                                                                client, name):
+    start_service(procs, router, run_id, tmp_path / "state", "acquisition_size=2", f"acquisition={name}")
+    client.feed(4)
+    versions = []
+    for _ in range(6):
+        q = client.pull_wait()
+        assert q.acquisition == name
+        versions.append(q.model_version)
+        assert client.answer(q.query_id, query=q).accepted
+    assert versions[0] == 0 and versions[-1] >= 1, versions
+
+
+@pytest.mark.timeout(90)
 def test_a_dying_labeler_loses_no_query_and_labels_are_accepted_once(procs, router, run_id, tmp_path, client):
     start_service(procs, router, run_id, tmp_path / "state", "acquisition_size=1", "acquisition=bald")
     client.feed(3)

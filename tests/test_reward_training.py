@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
 
 from pbrl.reward_nets import RewardEnsemble
 from reward_service.config import RewardServiceConfig
-from reward_service.training import PairData, fit, preference_logits, preference_loss, set_normaliser
+from reward_service.training import (
+    BackgroundFit,
+    PairData,
+    fit,
+    preference_logits,
+    preference_loss,
+    segment_inputs,
+    set_output_normaliser,
+)
 
 torch.set_num_threads(1)
 
@@ -42,7 +52,7 @@ def test_ensemble_learns_a_linear_reward_to_95_percent_heldout_accuracy():
 
     # the normalised reward has zero mean, unit std on recent data and tracks the true reward
     steps = torch.from_numpy(tl.reshape(-1, OBS + ACT))
-    set_normaliser(result.model, steps)
+    set_output_normaliser(result.model, steps)
     _, mean, _ = result.model.predict(steps[:, :OBS], steps[:, OBS:])
     assert abs(mean.mean().item()) < 1e-3 and abs(mean.std(unbiased=False).item() - 1) < 1e-3
     assert np.corrcoef(mean.numpy(), steps[:, :OBS].numpy() @ w)[0, 1] > 0.9
@@ -78,3 +88,50 @@ def test_bootstrap_members_differ_and_scratch_refits_are_reproducible():
     assert all(torch.equal(p, q) for p, q in zip(before, a.parameters()))
     assert not all(torch.equal(p, q) for p, q in zip(before, tuned.parameters()))
     torch.testing.assert_close(tuned.in_mean, a.in_mean)
+
+
+def _collected(fitting: BackgroundFit):
+    deadline = time.monotonic() + 60
+    while (refit := fitting.collect()) is None:
+        assert time.monotonic() < deadline, "the background fit did not finish"
+        time.sleep(0.01)
+    return refit
+
+
+@pytest.mark.timeout(120)
+def test_a_background_fit_runs_one_at_a_time_and_hands_back_its_result_or_its_error():
+    rng = np.random.default_rng(0)
+    w = rng.standard_normal(OBS)
+    left, right, y = linear_pairs(100, w, rng)
+    recent = left.reshape(-1, OBS + ACT)
+    fitting = BackgroundFit(RewardServiceConfig(hidden_sizes=[16], epochs=20, lr=1e-2))
+
+    def start(heldout):
+        fitting.start(RewardEnsemble(OBS, ACT, 2, [16]), PairData(left, right, y, heldout), recent,
+                      recent[:, :OBS] @ w, seed=1, labels_seen=100)
+
+    assert not fitting.running and fitting.collect() is None
+    start(np.zeros(100, bool))
+    assert fitting.running
+    with pytest.raises(RuntimeError, match="already running"):
+        start(np.zeros(100, bool))
+    refit = _collected(fitting)
+    assert not fitting.running and refit.labels_seen == 100 and refit.fit.epochs == 20
+    assert refit.env_agreement > 0.5
+    _, mean, _ = refit.fit.model.predict(recent[:, :OBS], recent[:, OBS:])
+    assert abs(mean.mean().item()) < 1e-3  # the output normaliser is set on the recent steps
+
+    start(np.ones(100, bool))
+    with pytest.raises(ValueError, match="no training labels"):
+        _collected(fitting)
+    assert not fitting.running
+
+
+def test_segment_inputs_are_the_nets_inputs_of_each_step():
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((3, 5, 2, 3))
+    act = rng.integers(0, 4, (3, 5))
+    x = segment_inputs(obs, act, state_only=False)
+    assert x.dtype == np.float32 and x.shape == (3, 5, 7)
+    np.testing.assert_array_equal(x, RewardEnsemble(6, 1).inputs(obs, act[..., None], lead=2).numpy())
+    np.testing.assert_array_equal(segment_inputs(obs, act, state_only=True), x[..., :6])

@@ -1,0 +1,430 @@
+"""The reward service's loop: one :class:`RewardService` serves predictions and query leases,
+acknowledges labels, takes trajectory chunks into the pool, and hands out the fitting (to
+:class:`~reward_service.training.BackgroundFit`) and the choice of queries (to
+:func:`reward_service.acquisition.choose`). The command line is reward_service/main.py.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+import torch
+
+from pbrl import validate as V
+from pbrl.bus import CACHE_MODELS, CACHE_SMALL, Bus, BusClosed
+from pbrl.process import StopSignal
+from pbrl.reward_nets import RewardEnsemble
+from pbrl.schema import (
+    Label,
+    LabelAck,
+    MessageError,
+    Metrics,
+    PreferenceQuery,
+    RewardModelSnapshot,
+    RewardPredictReply,
+    RewardPredictRequest,
+    TrajectoryChunk,
+    decode,
+    encode,
+    pack,
+    unpack,
+)
+from pbrl.topics import check_name
+from reward_service import acquisition
+from reward_service.config import RewardServiceConfig
+from reward_service.pool import PoolError, SegmentPool
+from reward_service.queries import LabelBudget, QueryBook
+from reward_service.store import StateStore
+from reward_service.training import BackgroundFit, FitResult, LabelSet, preference_probs, segment_inputs
+
+log = logging.getLogger("reward_service")
+
+ROLE = "reward-service"
+_WARM_SEGMENTS_PER_TICK = 32
+_IDLE_MIN_S, _IDLE_MAX_S = 50e-6, 1e-3
+
+
+def parse_parameters(text: str) -> dict[str, str]:
+    """``labeler=a&lease_s=30`` (or zenoh's ``;`` separator) -> {"labeler": "a", "lease_s": "30"}."""
+    out = {}
+    for part in text.replace(";", "&").split("&"):
+        key, _, value = part.partition("=")
+        if key:
+            out[key] = value
+    return out
+
+
+class RewardService:
+    """One reward service: call :meth:`tick` in a loop (or :meth:`run`)."""
+
+    def __init__(self, cfg: RewardServiceConfig, bus: Bus, store: StateStore):
+        self.cfg = cfg
+        self.bus = bus
+        self.store = store
+        self.rng = np.random.default_rng(cfg.seed)
+        self.pool = SegmentPool(cfg.segment_length, cfg.pool_size, cfg.short_tail)
+        self.book = QueryBook(store)
+        self.budget = LabelBudget(cfg)
+        self.labels = LabelSet(cfg.state_only, cfg.heldout_fraction)
+        for q, y in self.book.labeled:
+            self.labels.add(q, y)
+        self.model: RewardEnsemble | None = None
+        self.fitted_upto = 0      # trainable labels the current model (or the running fit) has seen
+        saved = store.load_model()
+        if saved is not None:
+            try:
+                self.model = RewardEnsemble.from_snapshot(decode(saved, RewardModelSnapshot, str(store.dir)))
+                self.fitted_upto = self.model.num_labels
+            except (ValueError, KeyError, TypeError) as exc:  # MessageError is a ValueError
+                log.warning("%s/model.pb is not a usable model (%s): ignored; the model is refit from the "
+                            "labels and its versions start again at 1", store.dir, exc)
+        self.env_steps_base = store.load_env_steps()   # seen before this start (restart, resume)
+        self.fitting = BackgroundFit(cfg)
+        self.last_fit: FitResult | None = None
+        self.env_agreement = float("nan")
+        self._seq: dict[tuple[str, int], int] = {}
+        self.counts = {"chunks_rejected": 0, "chunks_missed": 0, "predict_requests": 0,
+                       "predict_errors": 0, "acquisitions": 0}
+        t = bus.topics
+        self.env_spec = V.EnvSpec.of(cfg.env) if cfg.env else None
+        self._chunks = bus.subscribe(t.traj_all, TrajectoryChunk, capacity=256, ring=True,
+                                     check=lambda chunk, key: V.check_chunk(chunk, key, self.env_spec))
+        self._labels = bus.subscribe(t.labels_all, Label, capacity=1024, check=V.check_label)
+        self._predict = bus.serve(t.reward_predict)
+        self._latest = bus.serve(t.reward_latest)
+        self._next = bus.serve(t.queries_next)
+        self._model_pub = bus.publisher(t.reward_model, cache=CACHE_MODELS)
+        self._issued_pub = bus.publisher(t.queries_issued, cache=CACHE_SMALL)
+        self._metrics_pub = bus.publisher(t.metrics(bus.process_id))
+        self._ack_pubs: dict = {}
+        self._metrics_due = 0.0
+        self._warm: tuple[int, int] | None = None   # (model version, pool.next_sid) fully scored
+        log.info("state %s: %d queries pending, %d answers (%d trainable), model v%s",
+                 store.dir, len(self.book.pending), self.book.answered, len(self.labels),
+                 self.model.version if self.model else "-")
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self, stop: StopSignal) -> None:
+        pause = _IDLE_MIN_S
+        try:
+            while not stop.is_set():
+                if self.tick():
+                    pause = _IDLE_MIN_S
+                else:  # back off while idle: the machine is shared, a request resets the pause
+                    time.sleep(pause)
+                    pause = min(2 * pause, _IDLE_MAX_S)
+        except BusClosed:
+            pass
+
+    def tick(self) -> bool:
+        """Serve what is waiting, take new data, train and acquire when due; True if it did work."""
+        busy = self._serve_predict()
+        busy |= self._serve_latest_model()
+        busy |= self._serve_query_leases()
+        busy |= self._take_labels()
+        busy |= self._take_chunks()
+        self.book.release_expired()
+        busy |= self._collect_fit()
+        self._maybe_train()
+        self._maybe_acquire()
+        if not busy:
+            self._warm_cache()
+        if time.monotonic() >= self._metrics_due:
+            self.publish_metrics()
+        return busy
+
+    # ------------------------------------------------------------------ serving
+
+    def _serve_predict(self) -> bool:
+        served = False
+        while (q := self._predict.get(timeout=0)) is not None:
+            served = True
+            self.counts["predict_requests"] += 1
+            try:
+                reply = self._predict_reply(q)
+            except Exception as exc:  # an input no check foresaw: counted, answered, the service goes on
+                self.bus.refusals.error(str(q.key_expr), exc)
+                reply = RewardPredictReply(error=f"the request could not be served ({type(exc).__name__})")
+            if reply.error:
+                self.counts["predict_errors"] += 1
+            self.bus.reply(q, reply)
+            q.drop()
+        return served
+
+    def _predict_reply(self, q) -> RewardPredictReply:
+        reply = RewardPredictReply()
+        key = str(q.key_expr)
+        if self.model is None:
+            reply.error = (f"no reward model yet: the first version is trained once labels arrive "
+                           f"({len(self.labels)} trainable labels so far); retry later or watch reward/model")
+            return reply
+        reply.model_version = self.model.version
+        if q.payload is None:
+            reply.error = "empty request: send a RewardPredictRequest with obs [B, ...] and action [B, ...]"
+            return reply
+        try:
+            if len(q.payload) > self.bus.cfg.max_message_bytes:
+                raise V.Refused(key, "too_big", f"request of {len(q.payload)} bytes is over max_message_bytes")
+            req = decode(q.payload.to_bytes(), RewardPredictRequest, key)
+            if not req.obs.dtype:
+                raise ValueError(f"request has no obs: send obs [B, {self.model.obs_dim}]")
+            obs, act = V.check_predict_request(req, key, self.cfg.max_predict_rows)
+            members, mean, std = self.model.predict(obs, act)
+        except MessageError as exc:
+            self.bus.refusals.refuse(exc, key)
+            reply.error = str(exc)
+            return reply
+        except ValueError as exc:
+            reply.error = str(exc)
+            return reply
+        pack(members.numpy(), reply.member_reward)
+        pack(mean.numpy(), reply.mean)
+        pack(std.numpy(), reply.std)
+        return reply
+
+    def _serve_latest_model(self) -> bool:
+        served = False
+        while (q := self._latest.get(timeout=0)) is not None:
+            served = True
+            if self.model is not None:
+                self.bus.reply(q, self.model.to_snapshot())
+            q.drop()
+        return served
+
+    def _serve_query_leases(self) -> bool:
+        served = False
+        while (q := self._next.get(timeout=0)) is not None:
+            served = True
+            with self.bus.refusals.guard(str(q.key_expr)):
+                self._hand_out(q)
+            q.drop()
+        return served
+
+    def _hand_out(self, q) -> None:
+        params = parse_parameters(str(q.parameters))
+        labeler = params.get("labeler", "")
+        try:
+            check_name("labeler", labeler)
+            lease_s = float(params.get("lease_s") or self.cfg.lease_s)
+            if not 0 < lease_s <= self.cfg.max_lease_s:
+                raise ValueError(f"lease_s must be in (0, {self.cfg.max_lease_s}], not {lease_s}")
+        except ValueError as exc:
+            q.reply_err(f"queries/next needs parameters labeler=<id>&lease_s=<seconds>: {exc}".encode())
+            return
+        leased = self.book.lease(labeler, lease_s)
+        if leased is not None:
+            self.bus.reply(q, leased)
+
+    # ------------------------------------------------------------------ labels
+
+    def _take_labels(self) -> bool:
+        got = self._labels.drain(256)
+        for rec in got:
+            with self.bus.refusals.guard(rec.key):
+                self._take_label(rec)
+        return bool(got)
+
+    def _take_label(self, rec) -> None:
+        label = rec.msg
+        topic_id = rec.key.rsplit("/", 1)[-1]
+        try:
+            check_name("labeler id", topic_id)
+        except ValueError as exc:
+            raise V.Refused(rec.key, "labeler_id", str(exc)) from None
+        answer = self.book.answer(label, topic_id)
+        if answer.trainable is not None:
+            self.labels.add(*answer.trainable)
+        reason = answer.refusal
+        ack = LabelAck(query_id=label.query_id, labeler_id=topic_id, accepted=not reason,
+                       reason=reason, labels_total=self.book.answered,
+                       queue_length=self.book.queue_length, budget_total=self.cfg.budget_total)
+        if topic_id not in self._ack_pubs:
+            self._ack_pubs[topic_id] = self.bus.publisher(self.bus.topics.acks(topic_id), cache=CACHE_SMALL)
+        self._ack_pubs[topic_id].put(ack)
+        if reason:
+            log.info("label from %s refused: %s", topic_id, reason)
+
+    # ------------------------------------------------------------------ chunks
+
+    def _take_chunks(self) -> bool:
+        got = self._chunks.drain(64)
+        for rec in got:
+            with self.bus.refusals.guard(rec.key):
+                self._take_chunk(rec)
+        return bool(got)
+
+    def _take_chunk(self, rec) -> None:
+        h = rec.msg.header
+        stream = (h.source_id, h.incarnation)
+        last = self._seq.get(stream)
+        if last is not None and h.seq > last + 1:
+            self.counts["chunks_missed"] += h.seq - last - 1
+        self._seq[stream] = h.seq
+        try:
+            self.pool.add_chunk(rec.msg, h.source_id, h.incarnation)
+        except PoolError as exc:
+            self.counts["chunks_rejected"] += 1
+            log.warning("%s (%d chunks rejected)", exc, self.counts["chunks_rejected"])
+
+    # ------------------------------------------------------------------ training
+
+    def _template(self) -> RewardEnsemble:
+        if self.model is not None:
+            return self.model
+        seg = self.book.labeled[0][0].left
+        obs_dim = int(np.prod(unpack(seg.obs).shape[1:]))
+        act_dim = int(np.prod(unpack(seg.action).shape[1:]))
+        return RewardEnsemble(obs_dim, act_dim, self.cfg.ensemble_size, self.cfg.hidden_sizes,
+                              self.cfg.state_only, generator=torch.Generator().manual_seed(self.cfg.seed))
+
+    def _maybe_train(self) -> None:
+        new = len(self.labels) - self.fitted_upto
+        if self.fitting.running or new <= 0:
+            return
+        every = self.cfg.train_every_labels or self.cfg.acquisition_size
+        if self.book.pending and new < every:
+            return
+        template = self._template()
+        data = self.labels.pair_data(self.cfg.max_labels)
+        if self.model is None:  # the first fine-tune starts from a fresh net: give it input statistics
+            template.set_input_normaliser(np.concatenate([data.left, data.right]).reshape(-1, template.input_dim))
+        if len(self.pool):
+            steps = self.pool.sample_steps(self.cfg.norm_samples, self.rng)
+            recent = template.inputs(steps["obs"], steps["action"]).numpy()
+            env_reward = steps["env_reward"].astype(np.float64)
+        else:
+            recent, env_reward = self.labels.steps()
+        seed = int(self.rng.integers(2**62))
+        self.fitted_upto = len(self.labels)
+        self.fitting.start(template, data, recent, env_reward, seed, self.fitted_upto)
+
+    def _collect_fit(self) -> bool:
+        refit = self.fitting.collect()
+        if refit is None:
+            return False
+        result = refit.fit
+        net = result.model
+        net.version = (self.model.version if self.model else 0) + 1
+        net.num_labels = refit.labels_seen
+        snapshot = net.to_snapshot()
+        self.store.save_model(encode(snapshot))
+        self.model, self.last_fit, self.env_agreement = net, result, refit.env_agreement
+        self._model_pub.put(snapshot)
+        log.info("model v%d: %d labels, %d epochs in %.2f s, held-out accuracy %.3f, env agreement %.3f",
+                 net.version, refit.labels_seen, result.epochs, result.seconds, result.heldout_accuracy,
+                 refit.env_agreement)
+        self.publish_metrics()
+        return True
+
+    # ------------------------------------------------------------------ acquisition
+
+    def _score(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Raw member returns [K, n] of segments obs [n, H, ...], act [n, H, ...]."""
+        x = self.model.inputs(obs, act, lead=2)
+        with torch.no_grad():
+            return self.model.segment_returns(x).numpy()
+
+    def _warm_cache(self) -> None:
+        """Score a few unscored pool segments, so an acquisition finds their returns cached."""
+        if self.model is None or not len(self.pool) or self._warm == (self.model.version, self.pool.next_sid):
+            return
+        done = self.pool.member_returns(self.pool.recent_sids(), self._score, self.model.version,
+                                        limit=_WARM_SEGMENTS_PER_TICK)
+        if done is not None:
+            self._warm = (self.model.version, self.pool.next_sid)
+
+    def _maybe_acquire(self) -> None:
+        cfg = self.cfg
+        pending = len(self.book.pending)
+        if len(self.pool) < 2 or pending >= cfg.queue_target:
+            return
+        if cfg.refit_between_acquisitions and (
+            pending or self.fitting.running or len(self.labels) > self.fitted_upto
+        ):
+            return
+        room = self.budget.room(pending, self.book.answered, self.env_steps)
+        n = int(min(cfg.acquisition_size, room, cfg.queue_target - pending))
+        if n > 0:
+            self.acquire(n)
+
+    def acquire(self, n: int) -> list[PreferenceQuery]:
+        """Choose ``n`` pairs from ``n * oversampling`` random candidates and issue them."""
+        cfg = self.cfg
+        chosen = acquisition.choose(
+            cfg.acquisition, n, self.pool, self.rng, oversampling=cfg.oversampling,
+            recent_episodes=cfg.near_on_policy_episodes,
+            pair_probs=self._pair_probs if self.model is not None else None,
+            segment_features=self._segment_features, labelled_pairs=self._labelled_pair_features)
+        if chosen is None:
+            return []
+        version = self.model.version if self.model else 0
+        queries = []
+        ids = self.book.next_ids(len(chosen.left))
+        for qid, left, right, score in zip(ids, chosen.left, chosen.right, chosen.scores):
+            q = PreferenceQuery(query_id=qid, model_version=version, acquisition=chosen.name, score=float(score),
+                                env_id=self.pool.env_id)
+            q.left.CopyFrom(self.pool.segment(int(left)))
+            q.right.CopyFrom(self.pool.segment(int(right)))
+            queries.append(q)
+        self.book.add(queries)
+        for q in queries:
+            self._issued_pub.put(q)
+        self.counts["acquisitions"] += 1
+        return queries
+
+    def _pair_probs(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Per-member P[left ≻ right] [K, N] of pool segment pairs, from their cached returns."""
+        returns = self.pool.member_returns(np.concatenate([left, right]), self._score, self.model.version)
+        return preference_probs(returns[:, :len(left)] - returns[:, len(left):], self.cfg.error_model_rate)
+
+    def _segment_features(self, sids: np.ndarray) -> np.ndarray:
+        """Pool segments as flat net inputs [n, H*D]."""
+        x = segment_inputs(self.pool.arrays(sids, "obs"), self.pool.arrays(sids, "action"), self.cfg.state_only)
+        return x.reshape(len(sids), -1)
+
+    def _labelled_pair_features(self, limit: int) -> np.ndarray | None:
+        """The most recent ``limit`` labelled pairs as flat net inputs [C, 2*H*D]; None without labels."""
+        if not len(self.labels):
+            return None
+        d = self.labels.pair_data(limit)
+        return np.concatenate([d.left.reshape(len(d), -1), d.right.reshape(len(d), -1)], axis=1)
+
+    # ------------------------------------------------------------------ metrics
+
+    @property
+    def env_steps(self) -> int:
+        return self.env_steps_base + self.pool.stats["env_steps"]
+
+    def publish_metrics(self) -> None:
+        self._metrics_due = time.monotonic() + self.cfg.metrics_interval_s
+        self.store.save_env_steps(self.env_steps)
+        book, fit_ = self.book, self.last_fit
+        values = {
+            "labels": book.answered,
+            "labels_trainable": len(self.labels),
+            "skipped": book.skipped,
+            "refused": book.refused,
+            "queue_length": book.queue_length,
+            "leased": book.leased,
+            "leases_expired": book.leases_expired,
+            "queries_issued": book.issued,
+            "budget_total": self.cfg.budget_total,
+            "budget_left": self.budget.left(book.answered),
+            "model_version": self.model.version if self.model else 0,
+            "heldout_accuracy": self.model.heldout_accuracy if self.model else math.nan,
+            "env_reward_agreement": self.env_agreement,
+            "train_loss": fit_.train_loss if fit_ else math.nan,
+            "train_accuracy": fit_.train_accuracy if fit_ else math.nan,
+            "train_epochs": fit_.epochs if fit_ else 0,
+            "train_seconds": fit_.seconds if fit_ else 0.0,
+            "pool_segments": len(self.pool),
+            **self.pool.stats,
+            "env_steps": self.env_steps,
+            **self.counts,
+            **self.bus.refusals.as_metrics(),
+        }
+        self._metrics_pub.put(Metrics(role=ROLE, step=book.answered, values=values))
