@@ -15,33 +15,19 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from actors.config import ActorConfig
 from pbrl import schema as S
 from pbrl import validate as V
 from pbrl.bus import CACHE_CHUNKS, Bus
 from pbrl.policy_nets import PolicySpec, act, from_message
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class ActorConfig:
-    env: str = "HalfCheetah-v5"
-    num_envs: int = 1
-    chunk_steps: int = 64
-    seed: int = 0
-    seed_steps: int = 0          # random actions for this actor's first steps (SAC warm-up)
-    window_chunks: int = 0       # chunks granted before the learner says otherwise (0: 4 per env)
-    max_steps: int = 0           # stop after this many env steps (0: run until stopped)
-    torch_threads: int = 1
-    metrics_interval_s: float = 2.0
-    stall_s: float = 10.0        # blocked this long on an unchanged grant: assume chunks were lost
 
 
 def mujoco_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray, float] | None:

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import logging
 
-from actors.actor import Actor, ActorConfig
+from actors.actor import Actor
+from actors.config import ActorConfig
 from pbrl.bus import Bus, BusClosed
 from pbrl.config import bus_config_from_args
 from pbrl.process import StopSignal, role_config, role_parser

@@ -34,14 +34,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from deploy.roles import ROLES
 from deploy.status import run_supervised
-from deploy.supervisor import Child, Supervisor
+from deploy.supervisor import Child, Supervision, Supervisor
 from pbrl.bus import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml
-
-COMMANDS = {"router": "router", "recorder": "record", "reward-service": "reward-service",
-            "learner": "learner", "labeler": "labeler", "actor": "actor"}
-START_ORDER = ["router", "recorder", "reward-service", "learner", "labeler", "actor"]
 
 
 @dataclass
@@ -50,7 +47,7 @@ class RoleEntry:
     id: str = ""
     args: list = field(default_factory=list)
     restart: bool = True
-    final: bool | None = None        # None: the learner ends the run
+    final: bool | None = None        # None: as its role says (the learner ends the run)
     env: dict = field(default_factory=dict)
 
 
@@ -65,17 +62,12 @@ class HostEntry:
 
 
 @dataclass
-class ClusterConfig:
+class ClusterConfig(Supervision):
     run: str = ""
     connect: str = "tcp/127.0.0.1:7447"
     monitor_connect: str = ""
     config: str = ""
-    max_restarts: int = 3
-    restart_backoff_s: float = 1.0
-    restart_reset_s: float = 300.0   # a role that ran healthy this long has its restarts forgiven
-    liveliness_timeout_s: float = 30.0
-    start_timeout_s: float = 60.0
-    hosts: dict = field(default_factory=dict)
+    hosts: dict = field(default_factory=dict)   # host name -> HostEntry keys
 
 
 def load_cluster(path: str, run: str | None = None) -> tuple[ClusterConfig, list[Child]]:
@@ -85,8 +77,13 @@ def load_cluster(path: str, run: str | None = None) -> tuple[ClusterConfig, list
         cluster.run = run
     if not cluster.run:
         cluster.run = time.strftime("launch-%Y%m%d-%H%M%S")
+    return cluster, children(cluster, path)
+
+
+def children(cluster: ClusterConfig, where: str) -> list[Child]:
+    """The processes of a cluster description, in start order; ``where`` names it in errors."""
     if not cluster.hosts:
-        raise ConfigError(f"{path}: no hosts: list each host's roles under hosts:")
+        raise ConfigError(f"{where}: no hosts: list each host's roles under hosts:")
     kids: list[Child] = []
     for host_name, host_values in cluster.hosts.items():
         host = from_dict(HostEntry, host_values or {}, f"hosts.{host_name}")
@@ -97,25 +94,26 @@ def load_cluster(path: str, run: str | None = None) -> tuple[ClusterConfig, list
         for i, role_values in enumerate(host.roles):
             if isinstance(role_values, str):     # "- actor" is {role: actor}
                 role_values = {"role": role_values}
-            where = f"hosts.{host_name}.roles[{i}]"
-            entry = from_dict(RoleEntry, role_values, where)
-            if entry.role not in COMMANDS:
-                raise ConfigError(f"{where}: role {entry.role!r} is not one of {', '.join(COMMANDS)}")
+            entry_where = f"hosts.{host_name}.roles[{i}]"
+            entry = from_dict(RoleEntry, role_values, entry_where)
+            if entry.role not in ROLES:
+                raise ConfigError(f"{entry_where}: role {entry.role!r} is not one of {', '.join(ROLES)}")
             kids.append(_child(cluster, host_name, host, prefix, entry))
     names = [k.name for k in kids]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
-        raise ConfigError(f"{path}: role ids {', '.join(duplicates)} appear twice: give each an id:")
+        raise ConfigError(f"{where}: role ids {', '.join(duplicates)} appear twice: give each an id:")
     if not any(k.final for k in kids):
-        raise ConfigError(f"{path}: no role ends the run: add a learner (or mark a role final: true)")
-    kids.sort(key=lambda k: START_ORDER.index(k.role))
-    return cluster, kids
+        raise ConfigError(f"{where}: no role ends the run: add a learner (or mark a role final: true)")
+    kids.sort(key=lambda k: ROLES[k.role].start_order)
+    return kids
 
 
 def _child(cluster: ClusterConfig, host_name: str, host: HostEntry, prefix: list[str], entry: RoleEntry) -> Child:
     name = entry.id or entry.role
     args = [str(a).replace("{run}", cluster.run) for a in entry.args]
-    command = COMMANDS[entry.role]
+    role = ROLES[entry.role]
+    command = role.command
     if entry.role == "router":
         argv = [command, *args]
     else:
@@ -132,8 +130,18 @@ def _child(cluster: ClusterConfig, host_name: str, host: HostEntry, prefix: list
         argv += args
     return Child(name, entry.role, argv, host=host_name, prefix=prefix, workdir=host.workdir,
                  python=host.python, restart=entry.restart,
-                 final=entry.role == "learner" if entry.final is None else entry.final,
+                 final=role.final if entry.final is None else entry.final,
                  env={str(k): str(v) for k, v in entry.env.items()})
+
+
+def supervise_cluster(cluster: ClusterConfig, kids: list[Child], out: Path, open_bus,
+                      total_steps: int = 0) -> tuple[str, dict[str, float]]:
+    """Run a cluster's processes under a Supervisor until the run ends (see run_supervised); the
+    roles' output goes to ``out``/logs, the metrics to ``out``/tensorboard."""
+    sup = Supervisor(kids, cluster.run, out / "logs", max_restarts=cluster.max_restarts,
+                     backoff_s=cluster.restart_backoff_s, liveliness_timeout_s=cluster.liveliness_timeout_s,
+                     restart_reset_s=cluster.restart_reset_s)
+    return run_supervised(sup, open_bus, out / "tensorboard", cluster.start_timeout_s, total_steps)
 
 
 def _open_bus(cluster: ClusterConfig) -> Bus:
@@ -158,12 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     cluster, kids = load_cluster(args.cluster, args.run)
     out = Path(args.out) if args.out else Path("runs") / cluster.run
-    sup = Supervisor(kids, cluster.run, out / "logs", max_restarts=cluster.max_restarts,
-                     backoff_s=cluster.restart_backoff_s, liveliness_timeout_s=cluster.liveliness_timeout_s,
-                     restart_reset_s=cluster.restart_reset_s)
     print(f"pbrl launch: run {cluster.run}: " + ", ".join(f"{k.name}@{k.host}" for k in kids), flush=True)
-    outcome, summary = run_supervised(sup, lambda: _open_bus(cluster), out / "tensorboard",
-                                      cluster.start_timeout_s)
+    outcome, summary = supervise_cluster(cluster, kids, out, lambda: _open_bus(cluster))
     print(f"\nrun {cluster.run}: {outcome}")
     for key in ("env_steps", "labels", "heldout_accuracy", "eval_return"):
         if key in summary:

@@ -27,27 +27,22 @@ import math
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import yaml
 
-from actors.actor import ActorConfig
-from deploy.status import run_supervised
-from deploy.supervisor import Child, Supervisor
-from labeler.teachers import TEACHERS, LabelerConfig
-from learner.config import LearnerConfig
+from deploy.launch import ClusterConfig, children, supervise_cluster
+from deploy.roles import config_sections
+from deploy.supervisor import Supervision
+from labeler.config import TEACHERS
 from pbrl.bus import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
 from pbrl.ports import free_port, wait_for_port
-from reward_service.config import RewardServiceConfig
-
-ROLE_SECTIONS = {"actor": ActorConfig, "learner": LearnerConfig,
-                 "reward_service": RewardServiceConfig, "labeler": LabelerConfig}
 
 
 @dataclass
-class LocalConfig:
+class LocalConfig(Supervision):
     run: str = ""                   # run id; "" = local-<date>-<time>
     runs_dir: str = "runs"
     env: str = "Hopper-v5"
@@ -61,11 +56,6 @@ class LocalConfig:
     envs_per_actor: int = 1
     seed: int = 0
     port: int = 0                   # the router's loopback port; 0 = a free one
-    max_restarts: int = 3
-    restart_backoff_s: float = 1.0
-    restart_reset_s: float = 300.0   # a role that ran healthy this long has its restarts forgiven
-    liveliness_timeout_s: float = 30.0
-    start_timeout_s: float = 60.0
 
     def __post_init__(self):
         if self.algo not in ("sac", "ppo"):
@@ -117,13 +107,14 @@ def resolve(file_values: dict, overrides: dict, flags: dict) -> tuple[LocalConfi
         local.run = time.strftime("local-%Y%m%d-%H%M%S")
     run_dir = Path(local.runs_dir) / local.run
     base = profile(local, run_dir)
-    unknown = set(file_values) - set(ROLE_SECTIONS) - {"local"} - {"mode", "connect", "listen"}
-    unknown |= set(overrides) - set(ROLE_SECTIONS) - {"local"}
+    role_sections = config_sections()
+    unknown = set(file_values) - set(role_sections) - {"local"} - {"mode", "connect", "listen"}
+    unknown |= set(overrides) - set(role_sections) - {"local"}
     if unknown:
         raise ConfigError(f"unknown config section(s) {', '.join(sorted(unknown))}: the sections are "
-                          f"local, {', '.join(ROLE_SECTIONS)}")
+                          f"local, {', '.join(role_sections)}")
     sections = {}
-    for name, cls in ROLE_SECTIONS.items():
+    for name, cls in role_sections.items():
         values = merge(merge(base.get(name, {}), file_values.get(name) or {}), overrides.get(name) or {})
         sections[name] = asdict(from_dict(cls, values, name))
     learner = sections["learner"]
@@ -136,29 +127,31 @@ def resolve(file_values: dict, overrides: dict, flags: dict) -> tuple[LocalConfi
     return local, sections
 
 
-def children(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str) -> list[Child]:
-    config = str(run_dir / "config.yaml")
-    common = ["--run", local.run, "--config", config]
-    out = [
-        Child("router", "router", ["router", "--listen", endpoint]),
-        Child("recorder", "recorder", ["record", "--run", local.run, "--connect", endpoint, "--out",
-                                       str(run_dir / "log.mcap"), "--run-config", config]),
-    ]
-    if sections["learner"]["reward"] == "model":
-        out.append(Child("reward-service", "reward-service",
-                         ["reward-service", *common, "--state-dir", str(run_dir / "state" / "reward-service")]))
-    out.append(Child("learner", "learner", ["learner", *common], final=True))
-    if sections["learner"]["reward"] == "model":
+def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,
+            role_args: dict[str, list[str]]) -> ClusterConfig:
+    """The run as a one-host cluster description; ``role_args`` adds arguments to a role's command."""
+    learned = sections["learner"]["reward"] == "model"
+    roles = [{"role": "router", "args": ["--listen", endpoint]},
+             {"role": "recorder", "args": ["--out", str(run_dir / "log.mcap")]}]
+    if learned:
+        roles.append({"role": "reward-service",
+                      "args": ["--state-dir", str(run_dir / "state" / "reward-service")]})
+    roles.append({"role": "learner"})
+    if learned:
         seen: dict[str, int] = {}
         for teacher in local.teachers:
             seen[teacher] = seen.get(teacher, 0) + 1
             name = f"labeler-{teacher}" + (f"-{seen[teacher]}" if seen[teacher] > 1 else "")
-            out.append(Child(name, "labeler", ["labeler", *common, "--id", name, "--teacher", teacher,
-                                               "--acks-file", str(run_dir / "labels" / f"{name}.acks.jsonl")]))
+            roles.append({"role": "labeler", "id": name, "args": [
+                "--teacher", teacher, "--acks-file", str(run_dir / "labels" / f"{name}.acks.jsonl")]})
     for i in range(local.actors):
         seed = sections["actor"]["seed"] * 1000 + local.seed * 100 + i
-        out.append(Child(f"actor-{i}", "actor", ["actor", *common, "--id", f"actor-{i}", "--seed", str(seed)]))
-    return out
+        roles.append({"role": "actor", "id": f"actor-{i}", "args": ["--seed", str(seed)]})
+    for entry in roles:
+        entry["args"] = [*entry.get("args", []), *role_args.get(entry["role"], [])]
+    supervision = {f.name: getattr(local, f.name) for f in fields(Supervision)}
+    return ClusterConfig(run=local.run, connect=endpoint, config=str(run_dir / "config.yaml"),
+                         hosts={"local": {"roles": roles}}, **supervision)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,32 +185,26 @@ def main(argv: list[str] | None = None) -> int:
     return run_local(local, sections)
 
 
-def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | None = None,
-              prepare=None) -> int:
-    """Start, supervise and stop a resolved local run; ``prepare(run_dir)`` runs before any
-    process starts (``pbrl resume`` seeds the reward service's state there)."""
+def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]] | None = None) -> int:
+    """Start, supervise and stop a resolved local run; ``role_args``: role -> extra arguments of
+    its command (``pbrl resume`` links the recorder and the reward service to the old log)."""
     run_dir = Path(local.runs_dir) / local.run
     if (run_dir / "log.mcap").exists():
         raise ConfigError(f"run folder {run_dir} already holds a log: choose another --run "
                           f"(or continue it with pbrl resume {run_dir / 'log.mcap'})")
     (run_dir / "labels").mkdir(parents=True, exist_ok=True)
-    if prepare is not None:
-        prepare(run_dir)
     port = local.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     resolved = {"mode": "client", "connect": [endpoint], "local": asdict(local), **sections}
     (run_dir / "config.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
 
-    kids = children(local, sections, run_dir, endpoint)
-    kids[1].argv += recorder_args or []
+    description = cluster(local, sections, run_dir, endpoint, role_args or {})
+    kids = children(description, str(run_dir / "config.yaml"))
     learner = sections["learner"]
     print(f"pbrl local: run {local.run} in {run_dir}: {learner['algo']} on {learner['env']}, "
           f"{learner['total_env_steps']:,} env steps, "
           + (f"{local.budget} labels ({', '.join(local.teachers)})"
              if learner["reward"] == "model" else "true reward"), flush=True)
-    sup = Supervisor(kids, local.run, run_dir / "logs", max_restarts=local.max_restarts,
-                     backoff_s=local.restart_backoff_s, liveliness_timeout_s=local.liveliness_timeout_s,
-                     restart_reset_s=local.restart_reset_s)
 
     def open_bus() -> Bus:
         try:
@@ -226,8 +213,7 @@ def run_local(local: LocalConfig, sections: dict, recorder_args: list[str] | Non
             raise RuntimeError(f"the router did not listen on {endpoint}: see {run_dir / 'logs' / 'router.log'}") from None
         return Bus(BusConfig(connect=[endpoint]), local.run, "supervisor", "local")
 
-    outcome, summary = run_supervised(sup, open_bus, run_dir / "tensorboard", local.start_timeout_s,
-                                      learner["total_env_steps"])
+    outcome, summary = supervise_cluster(description, kids, run_dir, open_bus, learner["total_env_steps"])
     report(local, run_dir, outcome, summary)
     return 0 if outcome == "finished" else 1
 

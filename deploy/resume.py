@@ -3,9 +3,9 @@
     pbrl resume runs/RUN/log.mcap [--run NEW_RUN] [--steps N]
 
 A new run (default id <old run>-resumed) with the old run's config, where
-- the reward service starts from the logged queries and labels (its state folder is written from
-  the log: every issued query, every accepted label, the last model version), so the label count
-  and the budget carry over and model versions keep counting;
+- the reward service starts from the logged queries and labels (``--resume-from LOG``: it writes
+  its new state folder from the log, see reward_service/resume.py), so the label count and the
+  budget carry over and model versions keep counting;
 - the learner starts from the last logged policy weights with every logged transition in its
   replay buffer, and trains to the old run's total env steps (or N more with --steps);
 - the new log's metadata (pbrl.resumed_from) names the old log and its run id.
@@ -20,28 +20,10 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from deploy.local import ROLE_SECTIONS, LocalConfig, run_local
+from deploy.local import LocalConfig, run_local
+from deploy.roles import config_sections
 from pbrl.config import ConfigError, from_dict
 from pbrl.logfile import LogReader
-from pbrl.schema import encode
-from reward_service.offline import read_labels
-from reward_service.store import LABEL, QUERY, StateStore
-
-
-def seed_reward_state(log_path: str, state_dir: Path, env_steps: int) -> int:
-    """Write the reward service's state folder from a log; returns the labels carried over."""
-    logged = read_labels(log_path)
-    store = StateStore(state_dir)
-    try:
-        records = [(QUERY, encode(q)) for q in logged.queries.values()]
-        records += [(LABEL, encode(label)) for label in logged.label_msgs.values()]
-        store.append(records, sync=True)
-        if logged.online is not None:
-            store.save_model(encode(logged.online.to_snapshot()))
-        store.save_env_steps(env_steps)
-    finally:
-        store.close()
-    return len(logged.label_msgs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,22 +45,19 @@ def main(argv: list[str] | None = None) -> int:
     local.run = args.run or f"{summary.run_id}-resumed"
     local.runs_dir = args.runs_dir or local.runs_dir
     local.port = 0
-    sections = {name: asdict(from_dict(cls, config.get(name) or {}, name)) for name, cls in ROLE_SECTIONS.items()}
+    sections = {name: asdict(from_dict(cls, config.get(name) or {}, name))
+                for name, cls in config_sections().items()}
     run_dir = Path(local.runs_dir) / local.run
+    old_log = str(Path(args.file).resolve())
     learner = sections["learner"]
-    learner["resume_from"] = str(Path(args.file).resolve())
+    learner["resume_from"] = old_log
     if args.steps:
         learner["total_env_steps"] = env_steps + args.steps
     learner["save_weights"] = str(run_dir / "policy_final.pb")
     sections["actor"]["seed_steps"] = 0    # the policy has learned already: no random warm-up
-    carried = {}
-
-    def prepare(folder: Path) -> None:
-        if learner["reward"] == "model":
-            carried["labels"] = seed_reward_state(args.file, folder / "state" / "reward-service", env_steps)
-
     print(f"resuming run {summary.run_id} ({env_steps:,} logged env steps) as {local.run}", flush=True)
-    return run_local(local, sections, ["--resumed-from", str(Path(args.file).resolve())], prepare)
+    return run_local(local, sections, {"recorder": ["--resumed-from", old_log],
+                                       "reward-service": ["--resume-from", old_log]})
 
 
 if __name__ == "__main__":

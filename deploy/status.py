@@ -19,12 +19,11 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from deploy.roles import ROLES
 from deploy.supervisor import Supervisor
 from pbrl import schema as S
 from pbrl import validate as V
 from pbrl.bus import Bus
-
-WAIT_ALIVE = ("recorder", "reward-service", "learner")   # others start only once these are up
 
 # scalars kept out of TensorBoard: counters that only say the process is alive
 _TB_SKIP = {"granted_chunks", "chunks", "policy_version", "pending_chunks"}
@@ -167,8 +166,8 @@ def supervise(sup: Supervisor, monitor: RunMonitor, total_steps: int = 0,
 def run_supervised(sup: Supervisor, open_bus, tensorboard_dir: Path, start_timeout_s: float,
                    total_steps: int = 0) -> tuple[str, dict[str, float]]:
     """The whole life of a supervised run: start the routers, open the supervisor's own bus
-    (``open_bus()``), start every other child in order (waiting for each of WAIT_ALIVE to hold
-    its liveliness token), supervise, then stop everything in order. Returns why it ended and the
+    (``open_bus()``), start every other child in order (waiting for each role that ``waits_alive``
+    to hold its liveliness token), supervise, then stop everything in order. Returns why it ended and the
     last summary metrics."""
     bus = monitor = None
     outcome = "failed to start"
@@ -183,7 +182,8 @@ def run_supervised(sup: Supervisor, open_bus, tensorboard_dir: Path, start_timeo
             if child.role == "router":
                 continue
             sup.start(child)
-            if child.role in WAIT_ALIVE and not sup.wait_alive(child, start_timeout_s):
+            waits = child.role in ROLES and ROLES[child.role].waits_alive
+            if waits and not sup.wait_alive(child, start_timeout_s):
                 raise RuntimeError(f"{child.name} on {child.host} did not start: "
                                    f"see {sup.log_dir / (child.name + '.log')}")
         outcome = supervise(sup, monitor, total_steps)

@@ -29,14 +29,24 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from deploy.roles import DEFAULT_STOP_ORDER, ROLES
 from pbrl.process import EXIT_STOP_RUN
 
 log = logging.getLogger("supervisor")
 
 STOP_TIMEOUT_S = 20.0
 LOG_TAIL_LINES = 20
-# lower stops first: what produces data, then what consumes it, the recorder after all of them
-STOP_ORDER = {"actor": 0, "labeler": 0, "learner": 1, "reward-service": 1, "recorder": 2, "router": 3}
+
+
+@dataclass
+class Supervision:
+    """How a run's roles are watched: keys of a ``local:`` section and of a cluster file alike."""
+
+    max_restarts: int = 3
+    restart_backoff_s: float = 1.0
+    restart_reset_s: float = 300.0   # a role that ran healthy this long has its restarts forgiven
+    liveliness_timeout_s: float = 30.0
+    start_timeout_s: float = 60.0
 
 
 @dataclass
@@ -69,7 +79,8 @@ class Child:
 
     @property
     def stop_order(self) -> int:
-        return STOP_ORDER.get(self.role, 1)
+        role = ROLES.get(self.role)
+        return role.stop_order if role else DEFAULT_STOP_ORDER
 
     @property
     def remote(self) -> bool:

@@ -24,8 +24,9 @@ from pbrl.process import StopSignal, role_config, role_parser
 from pbrl.schema import Choice, ProcessStatus
 from pbrl.topics import check_name
 
+from labeler.config import TEACHERS, LabelerConfig
 from labeler.queries import QueryDesk
-from labeler.teachers import TEACHERS, LabelerConfig, Teacher
+from labeler.teachers import Teacher
 
 log = logging.getLogger("labeler")
 

@@ -48,7 +48,7 @@ class QueryDesk:
         self._cond = threading.Condition()
         self._closing = threading.Event()
         # subscribed before any label goes out, so no ack can come back unseen
-        self._subscription = bus.subscribe(bus.topics.key("acks/*"), LabelAck)
+        self._subscription = bus.subscribe(bus.topics.acks_all, LabelAck)
         self._reader = threading.Thread(target=self._read_acks, name="acks", daemon=True)
         self._reader.start()
 

@@ -47,9 +47,9 @@ from pbrl.config import ConfigError
 from pbrl.process import StopSignal
 from pbrl.schema import Choice, PreferenceQuery
 
+from labeler.config import LabelerConfig
 from labeler.queries import QueryDesk
 from labeler.render import Clip, ClipRenderer
-from labeler.teachers import LabelerConfig
 
 log = logging.getLogger("labeler.web")
 
@@ -100,8 +100,8 @@ class Annotator:
     render_error: str = ""   # why the latest query meant for this page could not be shown; told once
 
 
-class Desk:
-    """Annotators, their prepared queries and the supplier thread that fills them."""
+class PageState:
+    """The page's annotators, their prepared queries and the supplier thread that fills them."""
 
     def __init__(self, bus: Bus, cfg: LabelerConfig, base_id: str, stop: StopSignal):
         self.cfg = cfg
@@ -248,8 +248,8 @@ class LabelingServer(ThreadingHTTPServer):
 
     daemon_threads = True
 
-    def __init__(self, desk: Desk, host: str, port: int, token: str):
-        self.desk = desk
+    def __init__(self, page: PageState, host: str, port: int, token: str):
+        self.page = page
         self.token = token
         self.loopback = is_loopback(host)
         self._handlers = threading.BoundedSemaphore(MAX_HANDLERS)
@@ -375,17 +375,17 @@ class Handler(BaseHTTPRequestHandler):
             return
         if not self._allowed(api=True):
             return
-        desk = self.server.desk
+        page = self.server.page
         try:
             if url.path == "/api/status":
-                self._json(HTTPStatus.OK, {"labeler": desk.base_id, "prefetch": desk.cfg.prefetch,
-                                           "render_errors": desk.render_errors})
+                self._json(HTTPStatus.OK, {"labeler": page.base_id, "prefetch": page.cfg.prefetch,
+                                           "render_errors": page.render_errors})
             elif url.path == "/api/next":
-                a = desk.annotator(params.get("key", ""))
+                a = page.annotator(params.get("key", ""))
                 wait = min(max(float(params.get("wait", 0)), 0.0), _MAX_WAIT_S)
-                item = desk.current(a, wait)
-                out = {"progress": desk.progress(a)}
-                with desk.cond:
+                item = page.current(a, wait)
+                out = {"progress": page.progress(a)}
+                with page.cond:
                     if a.render_error:
                         out["render_error"], a.render_error = a.render_error, ""
                 if item is None:
@@ -401,17 +401,17 @@ class Handler(BaseHTTPRequestHandler):
                     }
                 self._json(HTTPStatus.OK, out)
             elif url.path == "/api/clip":
-                a = desk.annotator(params.get("key", ""))
+                a = page.annotator(params.get("key", ""))
                 side = params.get("side")
-                with desk.cond:
+                with page.cond:
                     item = next((p for p in a.ready if p.query.query_id == params.get("query")), None)
                 if item is None or side not in ("left", "right"):
                     self._error(HTTPStatus.NOT_FOUND, "no such clip among your queries")
                 else:
                     self._send(HTTPStatus.OK, getattr(item, side).jpeg, "image/jpeg")
-                    with desk.cond:
+                    with page.cond:
                         item.fetched.add(side)
-                        desk.cond.notify_all()
+                        page.cond.notify_all()
             else:
                 self._error(HTTPStatus.NOT_FOUND, f"no such API {url.path}")
         except LookupError as exc:
@@ -429,18 +429,18 @@ class Handler(BaseHTTPRequestHandler):
         body = self._body()
         if body is None:
             return
-        desk = self.server.desk
+        page = self.server.page
         try:
             if url.path == "/api/join":
-                a = desk.join(str(body.get("name", "")), body.get("key"))
+                a = page.join(str(body.get("name", "")), body.get("key"))
                 self._json(HTTPStatus.OK, {"key": a.key, "name": a.name, "labeler_id": a.labeler_id})
             elif url.path == "/api/label":
-                a = desk.annotator(str(body.get("key", "")))
+                a = page.annotator(str(body.get("key", "")))
                 choice = _CHOICES.get(str(body.get("choice")))
                 if choice is None:
                     raise ValueError(f"choice must be one of {', '.join(_CHOICES)}")
-                result = desk.answer(a, str(body.get("query_id", "")), choice)
-                self._json(HTTPStatus.OK, {**result, "progress": desk.progress(a)})
+                result = page.answer(a, str(body.get("query_id", "")), choice)
+                self._json(HTTPStatus.OK, {**result, "progress": page.progress(a)})
             else:
                 self._error(HTTPStatus.NOT_FOUND, f"no such API {url.path}")
         except PermissionError as exc:
@@ -457,13 +457,13 @@ def serve(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal) -> No
     generated = False
     if not is_loopback(cfg.host) and not token:
         token, generated = secrets.token_urlsafe(18), True
-    desk = Desk(bus, cfg, labeler_id, stop)
+    page = PageState(bus, cfg, labeler_id, stop)
     try:
-        server = LabelingServer(desk, cfg.host, cfg.port, token)
+        server = LabelingServer(page, cfg.host, cfg.port, token)
     except OSError as exc:
         raise ConfigError(f"cannot serve the labeling page on {cfg.host}:{cfg.port}: {exc.strerror}; "
                           "pick another --port (0: any free one) or --host") from None
-    desk.start()
+    page.start()
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
                               name="http", daemon=True)
     thread.start()
@@ -475,8 +475,8 @@ def serve(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal) -> No
         while not stop.wait(0.2):
             pass
     finally:
-        with desk.cond:
-            desk.cond.notify_all()
+        with page.cond:
+            page.cond.notify_all()
         server.shutdown()
         server.server_close()
-        desk.close()
+        page.close()

@@ -14,7 +14,6 @@ keys from a YAML file given with ``--config``; flags override the file.
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -106,10 +105,6 @@ def bus_config_from_args(
     if mode is not None:
         values["mode"] = mode
     return BusConfig(**values)
-
-
-def dump(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, default=str)
 
 
 def from_dict(cls, values: dict[str, Any] | None, where: str):

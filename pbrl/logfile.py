@@ -18,11 +18,13 @@ message into a valid, indexed segment (:func:`recover_segments`), keeping the or
 
 from __future__ import annotations
 
+import argparse
 import heapq
 import io
 import json
 import os
 import re
+import signal
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -468,4 +470,45 @@ def _copy(writer: Writer, record, schema_ids, channel_ids) -> int:
         writer.add_metadata(record.name, dict(record.metadata))
     elif isinstance(record, Attachment):
         writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
+    return 0
+
+
+def _end_quietly_on_closed_pipe() -> None:
+    # `pbrl log info f | head` ends quietly. Only the log commands: a process with a zenoh session
+    # must keep Python's SIG_IGN, or a peer that resets a TCP connection kills it without a word.
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+
+
+def info_main(argv: list[str] | None = None) -> int:
+    """``pbrl log info FILE``."""
+    _end_quietly_on_closed_pipe()
+    p = argparse.ArgumentParser(prog="pbrl log info", description="Topics, message counts, time span, config.")
+    p.add_argument("file", help="a run folder or a log file (all its segments are read)")
+    args = p.parse_args(argv)
+    with LogReader(args.file) as log:
+        print(format_info(log.summary()))
+    return 0
+
+
+def recover_main(argv: list[str] | None = None) -> int:
+    """``pbrl log recover FILE [-o OUT]``."""
+    _end_quietly_on_closed_pipe()
+    p = argparse.ArgumentParser(prog="pbrl log recover",
+                                description="Rewrite a killed recorder's file as a valid indexed one.")
+    p.add_argument("file", help="a run folder or a log: its unfinished segments are rewritten in "
+                                "place, the original bytes kept as <segment>.unfinished")
+    p.add_argument("-o", "--out", help="write the recovered copy of one FILE here instead")
+    args = p.parse_args(argv)
+    if args.out:
+        done = [(args.out, recover(args.file, args.out))]
+    else:
+        done = recover_segments(args.file)
+        if not done:
+            print(f"{args.file}: every segment is finished; nothing to recover")
+    for out, report in done:
+        print(
+            f"recovered {report.messages} messages in {report.chunks} chunks "
+            f"and {report.metadata} metadata records into {out}; reading stopped at: "
+            f"{report.stopped_by}" + ("" if args.out else f" (original bytes: {out}.unfinished)")
+        )
     return 0

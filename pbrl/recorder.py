@@ -25,6 +25,7 @@ with EXIT_STOP_RUN (the run cannot go on unrecorded).
 
 from __future__ import annotations
 
+import argparse
 import errno
 import json
 import logging
@@ -44,7 +45,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from pbrl.bus import Bus, BusClosed, Inbox
-from pbrl.config import BusConfig
+from pbrl.config import BusConfig, add_bus_arguments, bus_config_from_args, load_yaml
 from pbrl.logfile import (
     CHUNK_SIZE, UNDECODABLE_SUFFIX, LogReader, first_segment, iso_time, next_segment,
     recover_segments, segments,
@@ -469,3 +470,29 @@ def _stop_run(bus: Bus, reason: str) -> int:
     print(f"recorder stopped: {reason}", flush=True)
     bus.close(ProcessStatus.FAILED, reason)
     return EXIT_STOP_RUN
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``pbrl record``: record every message of a run to its MCAP log until stopped."""
+    p = argparse.ArgumentParser(prog="pbrl record", description="Record every message of a run to an MCAP file.")
+    add_bus_arguments(p)
+    p.add_argument("--run", required=True, help="run id")
+    p.add_argument("--out", required=True,
+                   help="the run's log, e.g. runs/RUN/log.mcap; a restarted recorder continues it "
+                        "in a new segment (log.1.mcap, ...), never truncating one")
+    p.add_argument("--id", default="recorder", help="this process's id (default recorder)")
+    p.add_argument("--run-config", help="YAML file of the run's config, stored as MCAP metadata")
+    p.add_argument("--resumed-from", help="the log of the run this one continues (linked in metadata)")
+    p.add_argument("--flush-interval", type=float, default=0.5,
+                   help="close an open chunk after this many seconds (default 0.5)")
+    p.add_argument("--disk-reserve-mb", type=float, default=8,
+                   help="disk space held back to finish the log when the disk fills (default 8)")
+    args = p.parse_args(argv)
+    run_config = load_yaml(args.run_config) if args.run_config else None
+    links = None
+    if args.resumed_from:
+        with LogReader(args.resumed_from) as old:
+            links = {"file": args.resumed_from, "run_id": old.run_id}
+    return run_recorder(bus_config_from_args(args), args.run, args.out, process_id=args.id,
+                        run_config=run_config, flush_interval_s=args.flush_interval,
+                        resumed_from=links, reserve_bytes=int(args.disk_reserve_mb * (1 << 20)))

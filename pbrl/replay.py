@@ -9,12 +9,14 @@ recorder — consume the replay as if the run were live. Raw undecodable payload
 
 from __future__ import annotations
 
+import argparse
 import logging
 import time
 
 from pbrl.bus import Bus
-from pbrl.config import BusConfig
+from pbrl.config import BusConfig, add_bus_arguments, bus_config_from_args
 from pbrl.logfile import LogReader
+from pbrl.process import StopSignal
 from pbrl.schema import encode
 
 log = logging.getLogger(__name__)
@@ -61,3 +63,26 @@ def _wait_for_roles(bus: Bus, roles: list[str], timeout: float) -> None:
                 raise RuntimeError(f"no {role} joined run {bus.run_id} within {timeout:.0f} s")
             time.sleep(0.2)
 
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="pbrl replay", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_bus_arguments(p)
+    p.add_argument("file", help="a run folder or its log file (all segments are read)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
+    p.add_argument("--run", help="the new run id (default replay-<date>-<time>)")
+    p.add_argument("--topic", action="append", metavar="PATTERN",
+                   help="replay only these relative keys, e.g. 'traj/*'; repeatable (default all)")
+    p.add_argument("--wait-for", action="append", metavar="ROLE", default=[],
+                   help="wait until a process of this role has joined the new run (e.g. recorder)")
+    args = p.parse_args(argv)
+    run_id = args.run or f"replay-{time.strftime('%Y%m%d-%H%M%S')}"
+    stop = StopSignal()
+    print(f"replaying {args.file} as run {run_id} at "
+          f"{'full speed' if args.speed <= 0 else f'{args.speed:g}x'}", flush=True)
+    counts = replay(args.file, bus_config_from_args(args), run_id, args.speed, args.topic,
+                    args.wait_for, stop=stop)
+    print(f"replayed {sum(counts.values())} messages on {len(counts)} topics as run {run_id}"
+          + (" (stopped early)" if stop.is_set() else ""), flush=True)
+    return 0

@@ -11,6 +11,7 @@ Writes, from the learner's and the reward service's metrics and the labels in th
 
 from __future__ import annotations
 
+import argparse
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -114,3 +115,18 @@ def report(path: str, out_dir: str) -> tuple[list[Path], str]:
     text = "\n".join(lines)
     (out / "summary.txt").write_text(text + "\n")
     return files, text
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="pbrl report", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", help="a run folder or its log file (all segments are read)")
+    p.add_argument("--out", help="directory for the plots (default RUN_DIR/report, or FILE without "
+                                 ".mcap + -report)")
+    args = p.parse_args(argv)
+    path = Path(args.file)
+    default = path / "report" if path.is_dir() else path.with_name(path.stem + "-report")
+    files, text = report(args.file, args.out or str(default))
+    print(text)
+    print("plots: " + ", ".join(str(f) for f in files))
+    return 0

@@ -22,7 +22,6 @@ from pbrl.schema import (
     ProcessStatus,
     RewardModelSnapshot,
     RewardPredictReply,
-    RewardPredictRequest,
     TrajectoryChunk,
 )
 
@@ -43,14 +42,6 @@ TOPIC_SCHEMAS: dict[str, type[Message]] = {
     "acks/*": LabelAck,
     "metrics/*": Metrics,
     "status/*/*": ProcessStatus,
-}
-
-# queryables: pattern -> request payload type (None: the query carries parameters only)
-QUERY_REQUESTS: dict[str, type[Message] | None] = {
-    "policy/latest": None,
-    "reward/latest": None,
-    "reward/predict": RewardPredictRequest,
-    "queries/next": None,
 }
 
 _SEGMENT_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
@@ -159,6 +150,10 @@ class Topics:
 
     def acks(self, labeler_id: str) -> str:
         return self.key(f"acks/{labeler_id}")
+
+    @property
+    def acks_all(self) -> str:
+        return self.key("acks/*")
 
     def metrics(self, source_id: str) -> str:
         return self.key(f"metrics/{source_id}")

@@ -82,8 +82,13 @@ def test_local_run_finishes_records_everything_and_beats_random(tiny_run):
     assert final.values["reward_model_version"] >= 3
 
 
-@pytest.mark.timeout(480)
-def test_killed_actor_and_reward_service_are_restarted_and_no_acked_label_is_lost(procs, tmp_path):
+@pytest.mark.timeout(540)
+def test_killed_roles_are_restarted_and_the_log_keeps_every_acked_label(procs, tmp_path):
+    """SIGKILL of the actor, the reward service and then the recorder mid-run: each is restarted,
+    and the finished log (all its segments) holds every label whose ack the labeler received (its
+    own record, not the log) and every message the killed recorder had written."""
+    from pbrl.logfile import recover
+
     run = "kills"
     run_dir = tmp_path / "runs" / run
     p = local(procs, tmp_path, run, "--steps", "6000", "--budget", "100")
@@ -97,33 +102,6 @@ def test_killed_actor_and_reward_service_are_restarted_and_no_acked_label_is_los
     wait_for(lambda: (child_pid(run, "reward-service") or service_pid) != service_pid, 60,
              "the reward service to be restarted")
     wait_for(lambda: accepted_labels(run_dir) > before, 150, "labels after the restart")
-
-    assert procs.wait(p, 400) == 0, procs.output(p)[-4000:]
-    out = procs.output(p)
-    assert re.search(r"actor-0 exited with status -9; restart 1/", out), out[-3000:]
-    assert re.search(r"reward-service exited with status -9; restart 1/", out), out[-3000:]
-
-    log_path = run_dir / "log.mcap"
-    acked = labeler_acked(run_dir)
-    labels = {m.msg.query_id for m in log_messages(log_path, "labels/*")}
-    assert len(acked) >= before
-    missing = sorted(acked - labels)
-    assert not missing, f"labels the labeler saw acked are missing from the log: {missing[:10]}"
-    # every label the service made durable (acked or not yet) is in the log too
-    assert accepted_labels(run_dir) <= len(labels)
-    # the restarted actor rejoined: chunks from two incarnations of actor-0
-    incarnations = {m.msg.header.incarnation for m in log_messages(log_path, "traj/actor-0")}
-    assert len(incarnations) == 2
-
-
-@pytest.mark.timeout(480)
-def test_killed_recorder_is_restarted_and_the_log_keeps_every_acked_label(procs, tmp_path):
-    from pbrl.logfile import recover
-
-    run = "reckill"
-    run_dir = tmp_path / "runs" / run
-    p = local(procs, tmp_path, run, "--steps", "5000", "--budget", "60")
-    wait_for(lambda: accepted_labels(run_dir) >= 10, 150, "the first labels")
     recorder_pid = child_pid(run, "recorder")
     os.kill(recorder_pid, signal.SIGKILL)
     killed = tmp_path / "killed.mcap"   # copied before the restarted recorder can touch it
@@ -132,19 +110,28 @@ def test_killed_recorder_is_restarted_and_the_log_keeps_every_acked_label(procs,
              "the recorder to be restarted")
 
     assert procs.wait(p, 400) == 0, procs.output(p)[-4000:]
-    assert re.search(r"recorder exited with status -9; restart 1/", procs.output(p))
-    assert (run_dir / "log.mcap.unfinished").read_bytes() == killed.read_bytes()
-    recover(killed, tmp_path / "first-recorder.mcap")
+    out = procs.output(p)
+    for role in ("actor-0", "reward-service", "recorder"):
+        assert re.search(rf"{role} exited with status -9; restart 1/", out), out[-3000:]
 
     acked = labeler_acked(run_dir)
     labels = {m.msg.query_id for m in log_messages(run_dir, "labels/*")}
-    assert len(acked) >= 50
+    assert len(acked) > before
     missing = sorted(acked - labels)
     assert not missing, f"{len(missing)} of {len(acked)} acked labels missing from the log: {missing[:10]}"
+    # every label the service made durable (acked or not yet) is in the log too
+    assert accepted_labels(run_dir) <= len(labels)
+    assert (run_dir / "log.mcap.unfinished").read_bytes() == killed.read_bytes()
+    recover(killed, tmp_path / "first-recorder.mcap")
     lost = message_keys(tmp_path / "first-recorder.mcap") - message_keys(run_dir)
     assert not lost, f"{len(lost)} messages the first recorder had written are gone: {sorted(lost)[:5]}"
     with LogReader(run_dir) as log:
         assert len(log.segments) == 2
+    print(f"\nacked labels missing from the log: 0 of {len(acked)}; messages of the killed "
+          f"segment missing: 0 of {len(message_keys(tmp_path / 'first-recorder.mcap'))}")
+    # the restarted actor rejoined: chunks from two incarnations of actor-0
+    incarnations = {m.msg.header.incarnation for m in log_messages(run_dir, "traj/actor-0")}
+    assert len(incarnations) == 2
 
 
 def test_local_refuses_bad_settings_by_name(procs, tmp_path):

@@ -1,0 +1,49 @@
+"""What each role of a run is, in one place: the supervisor, ``pbrl local`` and ``pbrl launch``
+all read this table.
+
+A role's config class is named by its path and imported only when asked for, from the role's
+light ``config`` module (no torch, no gymnasium), so nothing here loads a role.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Role:
+    command: str              # the pbrl command that runs it
+    start_order: int          # lower starts first
+    stop_order: int           # lower stops first
+    waits_alive: bool = False  # the roles after it start only once it holds its liveliness token
+    final: bool = False       # its exit with status 0 ends the run
+    section: str = ""         # its section of a run's config; "" = none
+    config_class: str = ""    # "module:Class" of that section's dataclass
+
+    def config_type(self) -> type:
+        module, name = self.config_class.split(":")
+        return getattr(importlib.import_module(module), name)
+
+
+# Stop order: what produces data, then what consumes it, the recorder after all of them.
+ROLES = {
+    "router": Role("router", start_order=0, stop_order=3),
+    "recorder": Role("record", start_order=1, stop_order=2, waits_alive=True),
+    "reward-service": Role("reward-service", start_order=2, stop_order=1, waits_alive=True,
+                           section="reward_service",
+                           config_class="reward_service.config:RewardServiceConfig"),
+    "learner": Role("learner", start_order=3, stop_order=1, waits_alive=True, final=True,
+                    section="learner", config_class="learner.config:LearnerConfig"),
+    "labeler": Role("labeler", start_order=4, stop_order=0,
+                    section="labeler", config_class="labeler.config:LabelerConfig"),
+    "actor": Role("actor", start_order=5, stop_order=0,
+                  section="actor", config_class="actors.config:ActorConfig"),
+}
+# a child whose role is not in ROLES (a test's stand-in process) stops with the consumers
+DEFAULT_STOP_ORDER = 1
+
+
+def config_sections() -> dict[str, type]:
+    """Config section -> its dataclass, for every role that has a section."""
+    return {role.section: role.config_type() for role in ROLES.values() if role.section}
