@@ -146,7 +146,6 @@ class Subscription(Generic[M]):
         self.refusals = refusals
         self.max_bytes = max_bytes
         self.check = check
-        self.rejected = 0
 
     def get(self, timeout: float | None = None) -> Received[M] | None:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -181,10 +180,8 @@ class Subscription(Generic[M]):
                 self.check(msg, key)
             return Received(key, msg)
         except MessageError as exc:
-            self.rejected += 1
             self.refusals.refuse(exc, key)
         except Exception as exc:  # a check that failed on input it did not foresee
-            self.rejected += 1
             self.refusals.error(key, exc)
         return None
 
