@@ -32,12 +32,12 @@ log = logging.getLogger(__name__)
 
 
 def mujoco_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """(qpos, qvel, time) of a MuJoCo env, None for any other env."""
-    u = env.unwrapped
-    data = getattr(u, "data", None)
-    if data is None or not hasattr(data, "qpos"):
+    """(qpos, qvel, time) of a MuJoCo-based env, None for any other env."""
+    physics = envs.physics(env)
+    if physics is None:
         return None
-    return data.qpos.copy(), data.qvel.copy(), float(data.time)
+    data = physics.data
+    return np.array(data.qpos), np.array(data.qvel), float(data.time)
 
 
 class _EnvTrack:
@@ -46,17 +46,24 @@ class _EnvTrack:
     def __init__(self, env: gym.Env, index: int, seed: int):
         self.env = env
         self.index = index
-        self.obs, _ = env.reset(seed=seed)
+        # every episode is reset with a seed of its own, recorded per step: with its actions, the
+        # seed re-simulates an episode of an env that has no physics state to render from
+        self._seeds = np.random.default_rng(seed)
+        self.reset()
         env.action_space.seed(seed)
         self.episode_id = 0
         self.episode_step = 0
         self.episode_return = 0.0
         self.clear()
 
+    def reset(self) -> None:
+        self.reset_seed = int(self._seeds.integers(2**31 - 1))
+        self.obs, _ = self.env.reset(seed=self.reset_seed)
+
     def clear(self) -> None:
         self.rows: dict[str, list] = {k: [] for k in (
             "obs", "action", "env_reward", "terminated", "truncated", "episode_id", "episode_step",
-            "policy_version", "qpos", "qvel", "sim_time", "log_prob")}
+            "policy_version", "qpos", "qvel", "sim_time", "log_prob", "reset_seed", "success")}
         self.next_obs: list[np.ndarray] = []
         self.next_obs_step: list[int] = []
 
@@ -73,7 +80,7 @@ class Actor:
         for i in range(cfg.num_envs):
             env = envs.make(cfg.env)
             self.tracks.append(_EnvTrack(env, i, cfg.seed * 1000 + i))
-        self.env_spec = V.EnvSpec.of_env(self.tracks[0].env)
+        self.env_spec = V.EnvSpec.of_env(self.tracks[0].env, cfg.env)
         self.window = cfg.window_chunks or 4 * cfg.num_envs
         self.granted_seq = self.window
         self.policy = None
@@ -190,7 +197,7 @@ class Actor:
         env_action = action
         if isinstance(track.env.action_space, gym.spaces.Box):
             env_action = np.clip(action, track.env.action_space.low, track.env.action_space.high)
-        next_obs, reward, terminated, truncated, _ = track.env.step(env_action)
+        next_obs, reward, terminated, truncated, info = track.env.step(env_action)
         rows = track.rows
         rows["obs"].append(track.obs)
         rows["action"].append(action)
@@ -201,6 +208,9 @@ class Actor:
         rows["episode_step"].append(track.episode_step)
         rows["policy_version"].append(version)
         rows["log_prob"].append(log_prob)
+        rows["reset_seed"].append(track.reset_seed)
+        if "success" in info:
+            rows["success"].append(bool(info["success"]))
         if state is not None:
             rows["qpos"].append(state[0])
             rows["qvel"].append(state[1])
@@ -216,7 +226,7 @@ class Actor:
             track.episode_id += 1
             track.episode_step = 0
             track.episode_return = 0.0
-            track.obs, _ = track.env.reset()
+            track.reset()
         else:
             track.obs = next_obs
 
@@ -234,6 +244,9 @@ class Actor:
         S.pack(np.asarray(r["policy_version"], np.int64), chunk.policy_version)
         S.pack(np.asarray(track.next_obs_step, np.int64), chunk.next_obs_step)
         S.pack(np.asarray(track.next_obs, np.float32), chunk.next_obs)
+        S.pack(np.asarray(r["reset_seed"], np.int64), chunk.reset_seed)
+        if len(r["success"]) == len(r["obs"]):
+            S.pack(np.asarray(r["success"], bool), chunk.success)
         if r["qpos"]:
             S.pack(np.asarray(r["qpos"], np.float64), chunk.qpos)
             S.pack(np.asarray(r["qvel"], np.float64), chunk.qvel)

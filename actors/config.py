@@ -3,12 +3,15 @@ check a run's settings without loading the actor."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from pbrl import envs
+from pbrl.config import ENV_SPEC
 
 
 @dataclass
 class ActorConfig:
-    env: str = "HalfCheetah-v5"
+    env: str = field(default="HalfCheetah-v5", metadata=ENV_SPEC)
     num_envs: int = 1
     chunk_steps: int = 64
     seed: int = 0
@@ -18,3 +21,6 @@ class ActorConfig:
     torch_threads: int = 1
     metrics_interval_s: float = 2.0
     stall_s: float = 10.0        # blocked this long on an unchanged grant: assume chunks were lost
+
+    def __post_init__(self):
+        self.env = envs.key(self.env)   # a spec (pbrl.envs): an id, or a mapping with kwargs, wrappers

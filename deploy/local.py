@@ -25,6 +25,7 @@ labels/<id>.acks.jsonl and each process's output in logs/.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shutil
 import sys
@@ -38,10 +39,11 @@ from deploy.launch import ClusterConfig, children, supervise_cluster
 from deploy.methods import METHODS
 from deploy.roles import config_sections
 from deploy.supervisor import Supervision
-from labeler.config import TEACHERS
+from labeler.config import TEACHERS, page_notice
 from learner.config import REWARDS
+from pbrl import envs
 from pbrl.bus import Bus
-from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
+from pbrl.config import ENV_SPEC, BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
 from pbrl.ports import free_port, wait_for_port
 
 
@@ -49,7 +51,7 @@ from pbrl.ports import free_port, wait_for_port
 class LocalConfig(Supervision):
     run: str = ""                   # run id; "" = local-<date>-<time>
     runs_dir: str = "runs"
-    env: str = "Pendulum-v1"
+    env: str = field(default="Pendulum-v1", metadata=ENV_SPEC)   # an env spec (pbrl.envs)
     method: str = "pebble"          # a preset of deploy/methods.py: pebble, rune, qpa, prefppo, sac, ...
     algo: str = ""                  # sac or ppo; "": the method's
     reward: str = ""                # model: learn the reward from preferences; env: true reward;
@@ -64,6 +66,7 @@ class LocalConfig(Supervision):
     port: int = 0                   # the router's loopback port; 0 = a free one
 
     def __post_init__(self):
+        self.env = envs.key(self.env)
         if self.method not in METHODS:
             raise ConfigError(f"local.method {self.method!r} is not one of {', '.join(METHODS)}")
         preset = METHODS[self.method](self.steps, 0)["learner"]
@@ -179,7 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one key, e.g. learner.sac.lr=1e-3 or local.budget=300; repeatable")
     p.add_argument("--run", help="run id (default local-<date>-<time>)")
     p.add_argument("--runs-dir", help="where run folders go (default runs)")
-    p.add_argument("--env", help="gymnasium environment id (default Pendulum-v1)")
+    p.add_argument("--env", help="env: a gymnasium id, dmc:DOMAIN-TASK, metaworld:TASK-v3 "
+                                 "(default Pendulum-v1; pbrl/envs.py says what else)")
+    p.add_argument("--env-kwargs", metavar="JSON", help="keyword arguments of the env, e.g. "
+                   "'{\"forward_reward_weight\": 2.0}'")
+    p.add_argument("--env-wrapper", action="append", default=[], metavar="NAME|JSON",
+                   help="a gymnasium wrapper, e.g. FlattenObservation or '{\"TimeLimit\": "
+                        "{\"max_episode_steps\": 200}}'; repeatable")
     p.add_argument("--method", choices=sorted(METHODS),
                    help="method preset (default pebble; deploy/methods.py says what each sets)")
     p.add_argument("--algo", choices=("sac", "ppo"), help="default: the method's")
@@ -195,12 +204,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def env_from_flags(args: argparse.Namespace, file_values: dict) -> str | dict | None:
+    """--env, --env-kwargs and --env-wrapper as an env spec (None: the file's or the default)."""
+    if args.env is None and args.env_kwargs is None and not args.env_wrapper:
+        return None
+    spec: dict = {"id": args.env or (file_values.get("local") or {}).get("env") or LocalConfig.env}
+    if isinstance(spec["id"], dict):
+        spec = dict(spec["id"])
+    if args.env_kwargs is not None:
+        try:
+            spec["kwargs"] = json.loads(args.env_kwargs)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"--env-kwargs is not valid JSON ({exc}): write e.g. "
+                              "'{\"forward_reward_weight\": 2.0}'") from None
+    wrappers = []
+    for item in args.env_wrapper:
+        try:
+            wrappers.append(json.loads(item) if item.lstrip().startswith("{") else item)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"--env-wrapper {item!r} is not valid JSON ({exc})") from None
+    if wrappers:
+        spec["wrappers"] = [*spec.get("wrappers", []), *wrappers]
+    return envs.key(spec)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     file_values = load_yaml(args.config) if args.config else {}
     overrides = parse_overrides(args.set)
     local, sections = resolve(file_values, overrides, {
-        "run": args.run, "runs_dir": args.runs_dir, "env": args.env, "method": args.method,
+        "run": args.run, "runs_dir": args.runs_dir, "env": env_from_flags(args, file_values),
+        "method": args.method,
         "algo": args.algo,
         "reward": args.reward, "steps": args.steps, "budget": args.budget, "teachers": args.teacher,
         "actors": args.actors, "seed": args.seed})
@@ -227,6 +261,10 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
           f"{learner['total_env_steps']:,} env steps, "
           + (f"{local.budget} labels ({', '.join(local.teachers)})"
              if learner["reward"] == "model" else "true reward"), flush=True)
+    for entry in description.hosts["local"]["roles"]:
+        if entry["role"] == "labeler" and entry["args"][entry["args"].index("--teacher") + 1] == "human":
+            print(page_notice(sections["labeler"], entry["id"], run_dir / "logs" / f"{entry['id']}.log"),
+                  flush=True)
 
     def open_bus() -> Bus:
         try:
@@ -265,7 +303,8 @@ def report(local: LocalConfig, run_dir: Path, outcome: str, summary: dict, learn
     for key, label in (("env_steps", "env steps"), ("updates", "updates"), ("labels", "labels"),
                        ("heldout_accuracy", "reward-model held-out accuracy"),
                        ("env_reward_agreement", "r̂ agreement with the env reward"),
-                       ("eval_return", "final eval return (true reward)")):
+                       ("eval_return", "final eval return (true reward)"),
+                       ("eval_success", "final eval success rate")):
         if key in summary and math.isfinite(summary[key]):
             print(f"  {label}: {summary[key]:,.3f}".rstrip("0").rstrip("."))
     if outcome == "finished" and math.isfinite(summary.get("eval_return", math.nan)):

@@ -77,7 +77,8 @@ class RunMonitor:
     def summary(self) -> dict[str, float]:
         learner, service = self.values("learner"), self.values("reward-service")
         out = {k: learner[k] for k in ("env_steps", "updates", "updates_per_s", "eval_return",
-                                       "eval_predicted_return", "train_return", "eval_random_return") if k in learner}
+                                       "eval_predicted_return", "train_return", "eval_random_return",
+                                       "eval_success") if k in learner}
         out.update({k: service[k] for k in ("labels", "budget_total", "heldout_accuracy",
                                             "env_reward_agreement", "model_version") if k in service})
         return out

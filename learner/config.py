@@ -14,7 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, is_dataclass
 
-from pbrl.config import ConfigError
+from pbrl.config import ENV_SPEC, ConfigError
+from pbrl import envs
 
 
 @dataclass
@@ -96,7 +97,7 @@ REWARDS = ("env", "model", "untrained")
 @dataclass
 class LearnerConfig:
     algo: str = "sac"
-    env: str = "HalfCheetah-v5"
+    env: str = field(default="HalfCheetah-v5", metadata=ENV_SPEC)
     reward: str = "env"              # env: the environment's own reward (true-reward baseline);
                                      # model: the reward service's newest model, evaluated here;
                                      # untrained: a fixed untrained model (the zero-label control)
@@ -117,6 +118,7 @@ class LearnerConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self):
+        self.env = envs.key(self.env)
         algorithms = [f.name for f in fields(self) if is_dataclass(getattr(self, f.name))]
         if self.algo not in algorithms:
             raise ConfigError(f"learner.algo {self.algo!r} must be {' or '.join(algorithms)}")

@@ -41,16 +41,19 @@ from pbrl.policy_nets import PolicySpec, act, to_message
 log = logging.getLogger(__name__)
 
 
-def evaluate(policy, env_id: str, episodes: int, seed: int, reward_model=None) -> tuple[float, float | None]:
-    """Mean return of the deterministic policy over ``episodes`` on the environment's reward, and
-    (given a reward model) the mean return that model predicts for the same episodes. ``policy``
-    None: uniformly random actions (the reference every run's return is read against)."""
+def evaluate(policy, env_id: str, episodes: int, seed: int,
+             reward_model=None) -> tuple[float, float | None, float | None]:
+    """Mean return of the deterministic policy over ``episodes`` on the environment's reward,
+    (given a reward model) the mean return that model predicts for the same episodes, and the
+    success rate where the env reports ``info["success"]`` (Meta-World: an episode succeeds if any
+    step does), else None. ``policy`` None: uniformly random actions (the reference every run's
+    return is read against)."""
     env = envs.make(env_id)
     env.action_space.seed(seed)
-    returns, predicted = [], []
+    returns, predicted, successes = [], [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
-        done, total = False, 0.0
+        done, total, success = False, 0.0, None
         seen_obs, seen_act = [], []
         while not done:
             if policy is None:
@@ -63,16 +66,21 @@ def evaluate(policy, env_id: str, episodes: int, seed: int, reward_model=None) -
             seen_act.append(np.asarray(a, np.float32))
             if isinstance(env.action_space, gym.spaces.Box):
                 a = np.clip(a, env.action_space.low, env.action_space.high)
-            obs, reward, terminated, truncated, _ = env.step(a)
+            obs, reward, terminated, truncated, info = env.step(a)
             total += float(reward)
+            if "success" in info:
+                success = bool(success) or bool(info["success"])
             done = terminated or truncated
         returns.append(total)
+        if success is not None:
+            successes.append(success)
         if reward_model is not None:
             act_in = None if reward_model.state_only else np.stack(seen_act)
             with torch.no_grad():
                 predicted.append(float(reward_model.predict(np.stack(seen_obs), act_in)[1].sum()))
     env.close()
-    return float(np.mean(returns)), (float(np.mean(predicted)) if predicted else None)
+    return (float(np.mean(returns)), float(np.mean(predicted)) if predicted else None,
+            float(np.mean(successes)) if successes else None)
 
 
 class Algorithm(Protocol):
@@ -131,7 +139,7 @@ class Learner:
         torch.set_num_threads(cfg.torch_threads)
         probe = envs.make(cfg.env)
         self.algo: Algorithm = ALGORITHMS[cfg.algo].build(probe, cfg)
-        self.env_spec = V.EnvSpec.of_env(probe)
+        self.env_spec = V.EnvSpec.of_env(probe, cfg.env)
         probe.close()
         self.rewards: RewardModelSource | None = None
         if cfg.reward == "model":
@@ -150,6 +158,7 @@ class Learner:
         self.lags: collections.deque = collections.deque(maxlen=64)
         self.last_losses: dict[str, float] = {}
         self.last_eval: float | None = None
+        self.last_eval_success: float | None = None
         self.last_eval_predicted: float | None = None
         self.last_eval_steps = -1
         self.random_return: float | None = None  # a random policy on the evaluation episodes
@@ -299,6 +308,8 @@ class Learner:
         if self.last_eval is not None:
             values["eval_return"] = self.last_eval
             values["eval_env_steps"] = self.last_eval_steps
+            if self.last_eval_success is not None:
+                values["eval_success"] = self.last_eval_success
         if self.random_return is not None:
             values["eval_random_return"] = self.random_return
         if self.rewards is not None:
@@ -316,7 +327,7 @@ class Learner:
         if self.random_return is None:
             self.random_return = evaluate(None, self.cfg.env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed)[0]
         model = self.rewards.model if self.rewards is not None else None
-        self.last_eval, self.last_eval_predicted = evaluate(
+        self.last_eval, self.last_eval_predicted, self.last_eval_success = evaluate(
             self.algo.policy, self.cfg.env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed,
             reward_model=model)
         self.last_eval_steps = self.env_steps

@@ -114,7 +114,7 @@ def train(path: str, cfg: OfflinePolicyConfig, reward_model=None) -> dict:
             log.info("%s update %d/%d: %s", cfg.algo, i + 1, cfg.updates,
                      ", ".join(f"{k} {v.item():.3f}" for k, v in out.items() if k.startswith("loss_")))
     seconds = time.monotonic() - started
-    returned, _ = evaluate(policy, env_id, cfg.eval_episodes, seed=20_000 + cfg.seed)
+    returned, _, _ = evaluate(policy, env_id, cfg.eval_episodes, seed=20_000 + cfg.seed)
     return {"env": env_id, "transitions": int(data.shape[0]), "updates": cfg.updates,
             "train_seconds": round(seconds, 1), "eval_return": returned,
             "random_return": evaluate(None, env_id, cfg.eval_episodes, 20_000 + cfg.seed)[0],

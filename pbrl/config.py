@@ -24,6 +24,9 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
 
 
+ENV_SPEC = {"env_spec": True}   # dataclass field metadata: the value is an env spec
+
+
 class ConfigError(ValueError):
     """A configuration that cannot work; the text names the key and what to do."""
 
@@ -109,7 +112,8 @@ def bus_config_from_args(
 
 def from_dict(cls, values: dict[str, Any] | None, where: str):
     """Build a config dataclass from a mapping, refusing unknown keys and bad types; a field whose
-    default is itself a dataclass is read from a nested mapping.
+    default is itself a dataclass is read from a nested mapping, a field marked ``ENV_SPEC`` from
+    an env spec (an id or a mapping: pbrl.envs).
 
     ``where`` names the section in errors, e.g. "learner.sac"."""
     values = dict(values or {})
@@ -122,7 +126,11 @@ def from_dict(cls, values: dict[str, Any] | None, where: str):
     defaults = cls()
     for name, value in values.items():
         default = getattr(defaults, name)
-        if is_dataclass(default):
+        if known[name].metadata.get("env_spec"):
+            from pbrl import envs
+
+            values[name] = envs.key(value) if value else value   # an id or an env: mapping
+        elif is_dataclass(default):
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}.{name} must be a mapping of keys, not {value!r}")
             values[name] = from_dict(type(default), value, f"{where}.{name}")

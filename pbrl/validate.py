@@ -164,15 +164,15 @@ class EnvSpec:
         return self.n_actions if self.discrete else math.prod(self.act_shape)
 
     @classmethod
-    def of_env(cls, env) -> "EnvSpec":
+    def of_env(cls, env, env_id: str) -> "EnvSpec":
+        """The sizes of ``env``, built by ``pbrl.envs.make(env_id)``."""
         import gymnasium as gym
 
         obs, act = env.observation_space, env.action_space
         if not isinstance(obs, gym.spaces.Box):
             raise ValueError(f"observation space {obs} is not a Box: pbrl needs vector observations")
-        env_id = env.spec.id if env.spec else ""
-        data = getattr(env.unwrapped, "data", None)
-        nq, nv = (len(data.qpos), len(data.qvel)) if hasattr(data, "qpos") else (0, 0)
+        physics = envs.physics(env)
+        nq, nv = (len(physics.data.qpos), len(physics.data.qvel)) if physics is not None else (0, 0)
         if isinstance(act, gym.spaces.Discrete):
             return cls(env_id, tuple(obs.shape), (), True, int(act.n), nq=nq, nv=nv)
         if not isinstance(act, gym.spaces.Box):
@@ -185,17 +185,23 @@ class EnvSpec:
     def of(cls, env_id: str) -> "EnvSpec":
         env = envs.make(check_env_id(env_id, "env"))
         try:
-            return cls.of_env(env)
+            return cls.of_env(env, env_id)
         finally:
             env.close()
 
 
 def check_env_id(env_id: str, topic: str) -> str:
-    """An env id from the wire names an env already registered with gymnasium: ``gym.make`` of
-    ``module:Env`` would import any module a sender names."""
-    if not isinstance(env_id, str) or ":" in env_id or not envs.registered(env_id):
-        raise Refused(topic, "env", f"env id {env_id[:80]!r} is not a registered gymnasium "
-                                    "environment (ids with a module part are never imported)")
+    """An env id from the wire is a canonical env spec (pbrl.envs.key) of an env pbrl can build:
+    a registered gymnasium id or a suite's, never ``module:Env`` (``gym.make`` would import any
+    module a sender names)."""
+    try:
+        canonical = isinstance(env_id, str) and envs.key(env_id) == env_id
+    except envs.EnvSpecError:
+        canonical = False
+    if not canonical or not envs.registered(env_id):
+        raise Refused(topic, "env", f"env id {str(env_id)[:80]!r} is not an env pbrl can build (a "
+                                    "registered gymnasium id, dmc:, metaworld:, or a canonical "
+                                    "env spec; ids with a module part are never imported)")
     return env_id
 
 
@@ -291,6 +297,10 @@ def check_chunk(chunk: S.TrajectoryChunk, topic: str, env: EnvSpec | None = None
         if arr is not None and arr.size:
             _steps(arr, name, steps, topic)
             _finite(arr, name, topic)
+    for name, kinds in (("reset_seed", "iu"), ("success", "b")):
+        arr = _array(getattr(chunk, name), name, topic, kinds, required=False)
+        if arr is not None and arr.size and arr.shape != (steps,):
+            raise Refused(topic, "shape", f"{name} has shape {list(arr.shape)}, expected [{steps}]")
     at = _array(chunk.next_obs_step, "next_obs_step", topic, "iu")
     next_obs = _array(chunk.next_obs, "next_obs", topic, "f")
     if at.ndim != 1 or next_obs.shape != (len(at), *obs.shape[1:]):
@@ -437,6 +447,9 @@ def check_status(msg: S.ProcessStatus, topic: str) -> None:
     _text(msg.role, "role", topic)
 
 
+MAX_EPISODE_STEPS = 100_000   # a re-simulated segment's prefix
+
+
 def check_segment(seg: S.Segment, name: str, topic: str) -> int:
     """A segment's per-step arrays agree; returns its length."""
     obs = _array(seg.obs, f"{name}.obs", topic, "f")
@@ -450,6 +463,16 @@ def check_segment(seg: S.Segment, name: str, topic: str) -> int:
         if arr is not None and arr.size:
             _steps(arr, f"{name}.{field}", steps, topic)
             _finite(arr, f"{name}.{field}", topic)
+    prefix = _array(seg.prefix_action, f"{name}.prefix_action", topic, "fiu", required=False)
+    if prefix is not None and prefix.size:
+        action = S.unpack(seg.action, f"{name}.action", topic)
+        if prefix.shape[1:] != action.shape[1:] or prefix.shape[0] != seg.start_step:
+            raise Refused(topic, "shape", f"{name}.prefix_action has shape {list(prefix.shape)}: "
+                                          f"expected [{seg.start_step}, *{list(action.shape[1:])}]")
+        if prefix.shape[0] > MAX_EPISODE_STEPS:
+            raise Refused(topic, "too_big", f"{name}.prefix_action has {prefix.shape[0]} steps "
+                                            f"(at most {MAX_EPISODE_STEPS})")
+        _finite(prefix, f"{name}.prefix_action", topic)
     return steps
 
 

@@ -20,13 +20,18 @@ K ensemble members, N candidate pairs).
   past that (:func:`batchbald`).
 - uniform and near_on_policy ignore the model (near_on_policy differs in where its candidates come
   from: the last N episodes, see ``SegmentPool.draw_pairs``).
+
+Repeated CartPole (the active reward modelling thesis, §6.5): :class:`RepeatedPair` adds copies of
+one fixed pair to every acquisition's candidates and counts how often the queries ask it again.
+Once one copy is labelled another tells the model nothing new, so an acquisition function whose
+uncertainty is sound stops asking it, while uniform asks it in proportion to its copies.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -240,6 +245,60 @@ def select(name: str, m: int, rng: np.random.Generator, p: np.ndarray | None = N
 
 
 @dataclass
+class RepeatedPair:
+    """``copies`` copies of one fixed pair, added to every acquisition's candidates, and the count
+    of the queries that asked it.
+
+    The thesis copies one of the 50 candidate pairs of a round 50 times and acquires its 5 labels
+    one at a time over that same set of 100. Here each acquisition draws fresh candidates, so the
+    pair is fixed for the run, not the round: it is the first candidate of the first acquisition
+    (a uniform draw from the pool), and a new one is taken the same way when either of its
+    segments has left the pool (``pairs`` counts them). Not saved: a restarted service takes a new
+    pair and counts from 0. The thesis's set-up in these terms: acquisition_size 1 (a refit after
+    each label), oversampling 50, 50 copies.
+
+    A query asks the pair when its segments are the pair's, in either order (a copy, or the pair
+    drawn again as an ordinary candidate). ``asked``: such queries; ``asked_again``: those after
+    the first of each pair (each one a label that told the model nothing new); ``queries``: every
+    query chosen while the copies were among the candidates."""
+
+    copies: int
+    left: int = -1
+    right: int = -1
+    pairs: int = 0
+    asked: int = 0
+    asked_again: int = 0
+    queries: int = 0
+    _asked_this_pair: int = field(default=0, init=False, repr=False)
+
+    def candidates(self, pool, first_left: int, first_right: int) -> tuple[np.ndarray, np.ndarray]:
+        """The copies (left, right) [copies] for an acquisition whose first drawn candidate is
+        (``first_left``, ``first_right``): the pair that becomes the fixed one when there is none."""
+        if self.left < 0 or min(self.left, self.right) < pool.oldest_sid:
+            self.left, self.right = int(first_left), int(first_right)
+            self.pairs += 1
+            self._asked_this_pair = 0
+        return np.full(self.copies, self.left, np.int64), np.full(self.copies, self.right, np.int64)
+
+    def count(self, left: np.ndarray, right: np.ndarray) -> int:
+        """Count queries (left, right) [m] just issued; returns how many asked the pair."""
+        left, right = np.asarray(left), np.asarray(right)
+        hits = int((((left == self.left) & (right == self.right))
+                    | ((left == self.right) & (right == self.left))).sum())
+        self.asked_again += hits - (hits > 0 and self._asked_this_pair == 0)
+        self._asked_this_pair += hits
+        self.asked += hits
+        self.queries += len(left)
+        return hits
+
+    def metrics(self) -> dict[str, float]:
+        return {"repeat_pair/copies": self.copies, "repeat_pair/pairs": self.pairs,
+                "repeat_pair/queries": self.queries, "repeat_pair/asked": self.asked,
+                "repeat_pair/asked_again": self.asked_again,
+                "repeat_pair/fraction": self.asked / self.queries if self.queries else math.nan}
+
+
+@dataclass
 class Chosen:
     """Pairs to ask about: pool segment ids ``left``/``right`` [m] and their ``scores`` [m], chosen
     by ``name`` (uniform, or kcenter for kcenter_<score>, where there is no model to score with yet)."""
@@ -253,10 +312,12 @@ class Chosen:
 def choose(name: str, m: int, pool, rng: np.random.Generator, *, oversampling: int, recent_episodes: int,
            pair_probs: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
            segment_features: Callable[[np.ndarray], np.ndarray],
-           labelled_pairs: Callable[[int], np.ndarray | None]) -> Chosen | None:
+           labelled_pairs: Callable[[int], np.ndarray | None],
+           repeated: RepeatedPair | None = None) -> Chosen | None:
     """Choose ``m`` pairs of ``pool`` segments (a ``SegmentPool``) by the acquisition function
     ``name`` from ``m * oversampling`` random candidate pairs; near_on_policy draws them from the
-    last ``recent_episodes`` episodes. None when the pool holds no candidate pair there.
+    last ``recent_episodes`` episodes. None when the pool holds no candidate pair there. With
+    ``repeated``, its copies of the fixed pair join the candidates (the caller counts the result).
 
     ``pair_probs(left, right)``: per-member P[left ≻ right] [K, N] of candidate pairs (None
     without a model: the score functions and batchbald fall back to uniform, kcenter_<score> to
@@ -266,9 +327,12 @@ def choose(name: str, m: int, pool, rng: np.random.Generator, *, oversampling: i
     if pair_probs is None:
         name = "kcenter" if name in COMBINED else "uniform" if name in (*SCORES, "batchbald") else name
     left, right = pool.draw_pairs(m * oversampling, rng, recent_episodes if name == "near_on_policy" else 0)
-    count = len(left)
-    if count == 0:
+    if len(left) == 0:
         return None
+    if repeated is not None:
+        copies = repeated.candidates(pool, left[0], right[0])
+        left, right = np.concatenate([left, copies[0]]), np.concatenate([right, copies[1]])
+    count = len(left)
     p = features = centers = None
     if name in (*SCORES, *COMBINED, "batchbald"):
         p = pair_probs(left, right)

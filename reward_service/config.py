@@ -8,20 +8,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from pbrl.config import ConfigError
+from pbrl import envs
+from pbrl.config import ENV_SPEC, ConfigError
 from reward_service.acquisition import NAMES as ACQUISITIONS
 
 RETRAIN_MODES = ("scratch", "finetune")
 LABEL_SCHEDULES = ("rounds", "hyperbolic", "inverse_quadratic", "christiano")
 SHORT_TAILS = ("drop", "pad")
+MAX_REPEAT_PAIR = 100_000   # copies of the repeated pair: candidates are scored [K, N] at once
 
 
 @dataclass
 class RewardServiceConfig:
     seed: int = 0
     torch_threads: int = 1
-    env: str = ""                      # the run's gymnasium id: chunks must fit its sizes ("": the
-                                       # first chunk's sizes are the pool's)
+    env: str = field(default="", metadata=ENV_SPEC)  # the run's env spec (pbrl.envs): chunks must fit its sizes
+                                       # ("": the first chunk's sizes are the pool's)
     max_predict_rows: int = 100_000    # rows of one reward/predict request
 
     # the model: K MLP members r̂(s,a), or r̂(s) with state_only
@@ -76,6 +78,9 @@ class RewardServiceConfig:
     refit_between_acquisitions: bool = True
     near_on_policy_episodes: int = 10
     queue_size: int = 0                # refill the queue below this; 0: acquisition_size
+    repeat_pair: int = 0               # Repeated CartPole (the thesis's §6.5): this many copies of one
+                                       # fixed pair join every acquisition's candidates, and metrics
+                                       # repeat_pair/* count the queries that ask it again; 0: off
 
     # the label budget
     budget_total: int = 0              # 0: unlimited
@@ -101,6 +106,8 @@ class RewardServiceConfig:
     metrics_interval_s: float = 2.0
 
     def __post_init__(self):
+        if self.env:
+            self.env = envs.key(self.env)
         if self.acquisition not in ACQUISITIONS:
             raise ConfigError(f"reward_service.acquisition {self.acquisition!r} is not one of "
                               f"{', '.join(ACQUISITIONS)}")
@@ -136,6 +143,7 @@ class RewardServiceConfig:
                               f"crop_min={self.crop_min}, crop_max={self.crop_max}")
         self._check_surf_rime()
         self._check_label_schedule()
+        self._check_repeat_pair()
         points = self.budget_schedule
         if points and not (
             all(isinstance(p, (list, tuple)) and len(p) == 2 for p in points)
@@ -143,6 +151,13 @@ class RewardServiceConfig:
         ):
             raise ConfigError("reward_service.budget_schedule must be [[env_steps, labels], ...] with "
                               f"env_steps increasing and labels not decreasing, not {points!r}")
+
+    def _check_repeat_pair(self) -> None:
+        n = self.repeat_pair
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_REPEAT_PAIR:
+            raise ConfigError(f"reward_service.repeat_pair must be a whole number in [0, {MAX_REPEAT_PAIR}]: "
+                              f"the copies of one fixed pair added to every acquisition's candidates "
+                              f"(the thesis: 50, beside 50 candidates; 0: off), not {n!r}")
 
     def _check_label_schedule(self) -> None:
         if self.label_schedule not in LABEL_SCHEDULES:

@@ -5,11 +5,29 @@ span chunks, and a chunk may hold the end of one episode and the start of the ne
 cut back to back from an episode's first step and never cross an episode boundary. The last
 ``< segment_length`` steps of an episode are dropped or padded (the final step repeated), as
 configured, and counted either way. A stream that does not continue where it left off (a new
-incarnation, an episode that changes without an end flag, a skipped step) loses its unfinished
-steps, counted as ``steps_dropped_gap``.
+incarnation, an episode that changes without an end flag, a skipped step, a changed reset seed)
+loses its unfinished steps, counted as ``steps_dropped_gap``.
 
 The pool is a ring of the ``capacity`` most recent segments. Each segment has a serial id
 (``sid``); ``sid`` is in the pool while ``sid >= next_sid - capacity``.
+
+Re-simulation. A labeler renders a MuJoCo segment from its physics state (qpos, qvel); an env
+without one (CartPole, the gridworld) can only be replayed: ``env.reset(seed=reset_seed)``, then
+the episode's actions before the segment (``prefix_action``), then the segment's own. So for
+chunks that carry ``reset_seed`` and no qpos, a stream keeps every action of its open episode from
+step 0, and each segment cut from it gets the episode's seed and a view of the actions before its
+``start_step``. The views of one episode share one append-only buffer that grows by doubling, so
+an episode costs less than 4x its actions however many segments it has (CartPole, 8 bytes a
+step: the 500 episodes of 500 steps in a pool of 5,000 50-step segments take under 8 MB, against
+2 MB for the segments' own actions), and a segment's view goes when the ring drops the segment.
+A stream first seen after its episode's step 0 (the pool started mid-episode, e.g. after a
+restart, or a gap) cannot give the full prefix: its segments get ``reset_seed`` -1 and no prefix,
+counted as ``segments_no_prefix``; so do those of an episode whose seed is negative (an actor that
+did not seed the reset). Segments with a physics state get -1 and no prefix.
+
+The pool is not saved: a restarted service starts with an empty one (its streams then start
+mid-episode). What a query asked survives in the state journal, which stores the whole
+PreferenceQuery, the segments' reset_seed and prefix_action included.
 """
 
 from __future__ import annotations
@@ -28,6 +46,31 @@ class PoolError(ValueError):
 _FIELDS = ("obs", "action", "env_reward", "qpos", "qvel", "sim_time")
 
 
+class _ActionLog:
+    """An episode's actions from step 0, append-only; :meth:`prefix` hands out views, which stay
+    valid when the buffer is reallocated (the old one lives on under them)."""
+
+    def __init__(self, first: np.ndarray):
+        self._buf = np.array(first)
+        self.n = len(first)
+
+    def append(self, actions: np.ndarray) -> None:
+        end = self.n + len(actions)
+        if end > len(self._buf):
+            grown = np.empty((max(end, 2 * len(self._buf)), *self._buf.shape[1:]), self._buf.dtype)
+            grown[:self.n] = self._buf[:self.n]
+            self._buf = grown
+        self._buf[self.n:end] = actions
+        self.n = end
+
+    def prefix(self, steps: int) -> np.ndarray:
+        if steps == 0:   # not a view: an empty view would keep the buffer alive
+            return np.empty((0, *self._buf.shape[1:]), self._buf.dtype)
+        view = self._buf[:steps]
+        view.flags.writeable = False
+        return view
+
+
 @dataclass
 class _Stream:
     incarnation: int
@@ -35,6 +78,9 @@ class _Stream:
     next_step: int          # episode_step expected next
     start_step: int         # episode step of buffered[0]
     serial: int             # pool-wide episode number
+    seed: int = -1          # the episode's reset seed where re-simulation is wanted, else -1
+    actions: _ActionLog | None = None   # every action since step 0, for segments' prefixes
+    no_prefix: bool = False  # re-simulation wanted but impossible (first seen mid-episode)
     buffered: dict[str, list[np.ndarray]] = field(default_factory=lambda: {f: [] for f in _FIELDS})
     length: int = 0
 
@@ -48,7 +94,7 @@ class SegmentPool:
         self.env_id = ""
         self.episodes = 0                 # episodes seen (serials handed out)
         self.stats = {"chunks": 0, "env_steps": 0, "segments": 0, "segments_padded": 0,
-                      "steps_dropped_short": 0, "steps_dropped_gap": 0}
+                      "steps_dropped_short": 0, "steps_dropped_gap": 0, "segments_no_prefix": 0}
         self._streams: dict[tuple[str, int], _Stream] = {}
         self._data: dict[str, np.ndarray] | None = None
         self._source = [""] * capacity
@@ -56,6 +102,8 @@ class SegmentPool:
         self._episode_id = np.zeros(capacity, np.int64)
         self._start_step = np.zeros(capacity, np.int64)
         self._serial = np.zeros(capacity, np.int64)
+        self._seed = np.full(capacity, -1, np.int64)
+        self._prefix: list[np.ndarray | None] = [None] * capacity
         self._returns: np.ndarray | None = None   # [K, capacity] cached raw returns
         self._returns_ok = np.zeros(capacity, bool)
         self._returns_key: object = None
@@ -76,6 +124,7 @@ class SegmentPool:
     def add_chunk(self, chunk: TrajectoryChunk, source_id: str, incarnation: int = 0) -> int:
         """Cut a chunk into the pool; returns the number of segments it completed."""
         arrays = self._unpack(chunk)
+        seeds = self._reset_seeds(chunk, arrays, source_id)
         episode_id = unpack(chunk.episode_id, "episode_id")
         episode_step = unpack(chunk.episode_step, "episode_step")
         done = unpack(chunk.terminated, "terminated") | unpack(chunk.truncated, "truncated")
@@ -83,6 +132,18 @@ class SegmentPool:
         if not (len(episode_step) == len(done) == T) or any(len(a) != T for a in arrays.values()):
             raise PoolError(f"chunk from {source_id}: arrays disagree on the number of steps "
                             f"({ {k: len(v) for k, v in arrays.items()} }, episode_id {T})")
+        pieces = []   # (first, last) of each episode's steps in the chunk
+        start = 0
+        for t in range(T):
+            if t == T - 1 or done[t] or episode_id[t + 1] != episode_id[t]:
+                pieces.append((start, t))
+                start = t + 1
+        if seeds is not None:
+            for a, b in pieces:
+                if (seeds[a:b + 1] != seeds[a]).any():
+                    raise PoolError(f"chunk from {source_id}: reset_seed changes within episode "
+                                    f"{episode_id[a]} (steps {episode_step[a]}..{episode_step[b]}); an "
+                                    "episode has one reset seed")
         if not self.env_id:
             self.env_id = chunk.env_id
         elif chunk.env_id != self.env_id:
@@ -92,15 +153,11 @@ class SegmentPool:
         self.stats["env_steps"] += T
         key = (source_id, int(chunk.env_index))
         made = 0
-        start = 0
-        for t in range(T):
-            last = t == T - 1 or done[t] or episode_id[t + 1] != episode_id[t]
-            if not last:
-                continue
-            made += self._extend(key, incarnation, chunk.env_index, int(episode_id[start]),
-                                 int(episode_step[start]), int(episode_step[t]),
-                                 {k: v[start:t + 1] for k, v in arrays.items()}, bool(done[t]))
-            start = t + 1
+        for a, b in pieces:
+            made += self._extend(key, incarnation, chunk.env_index, int(episode_id[a]),
+                                 int(episode_step[a]), int(episode_step[b]),
+                                 {k: v[a:b + 1] for k, v in arrays.items()}, bool(done[b]),
+                                 None if seeds is None else int(seeds[a]))
         return made
 
     def _unpack(self, chunk: TrajectoryChunk) -> dict[str, np.ndarray]:
@@ -120,16 +177,38 @@ class SegmentPool:
                                     f"holds {list(self._data[f].shape[2:])}")
         return out
 
-    def _extend(self, key, incarnation, env_index, episode_id, first_step, last_step, arrays, ends) -> int:
+    @staticmethod
+    def _reset_seeds(chunk: TrajectoryChunk, arrays: dict[str, np.ndarray], source_id: str) -> np.ndarray | None:
+        """The chunk's per-step reset seeds [T] where its segments are to be re-simulated (it
+        carries them and no physics state); None otherwise."""
+        seeds = unpack(chunk.reset_seed, "reset_seed")
+        if seeds.size == 0 or arrays["qpos"].size:
+            return None
+        if seeds.dtype.kind not in "iu" or seeds.shape != (len(arrays["obs"]),):
+            raise PoolError(f"chunk from {source_id}: reset_seed is {seeds.dtype} {list(seeds.shape)}, expected "
+                            f"[{len(arrays['obs'])}] integers (one per step)")
+        return seeds
+
+    def _extend(self, key, incarnation, env_index, episode_id, first_step, last_step, arrays, ends,
+                seed: int | None) -> int:
         stream = self._streams.get(key)
+        seed_value = -1 if seed is None else seed
         continues = (stream is not None and stream.incarnation == incarnation
-                     and stream.episode_id == episode_id and stream.next_step == first_step)
+                     and stream.episode_id == episode_id and stream.next_step == first_step
+                     and stream.seed == seed_value)
         if not continues:
             if stream is not None:
                 self.stats["steps_dropped_gap"] += stream.length
-            stream = _Stream(incarnation, episode_id, first_step, first_step, self.episodes)
+            stream = _Stream(incarnation, episode_id, first_step, first_step, self.episodes, seed_value)
+            if seed is not None:
+                if first_step == 0 and seed >= 0:
+                    stream.actions = _ActionLog(arrays["action"])
+                else:
+                    stream.no_prefix = True
             self.episodes += 1
             self._streams[key] = stream
+        elif stream.actions is not None:
+            stream.actions.append(arrays["action"])
         for f, v in arrays.items():
             stream.buffered[f].append(v)
         stream.length += len(arrays["obs"])
@@ -170,6 +249,13 @@ class SegmentPool:
         self._episode_id[slot] = stream.episode_id
         self._start_step[slot] = stream.start_step
         self._serial[slot] = stream.serial
+        if stream.actions is not None:
+            self._seed[slot] = stream.seed
+            self._prefix[slot] = stream.actions.prefix(stream.start_step)
+        else:
+            self._seed[slot] = -1
+            self._prefix[slot] = None
+            self.stats["segments_no_prefix"] += stream.no_prefix
         self._returns_ok[slot] = False
         self.next_sid += 1
         self.stats["segments"] += 1
@@ -191,10 +277,20 @@ class SegmentPool:
         """Everything a labeler needs to show and judge one segment."""
         slot = int(self._slots([sid])[0])
         seg = Segment(source_id=self._source[slot], env_index=int(self._env_index[slot]),
-                      episode_id=int(self._episode_id[slot]), start_step=int(self._start_step[slot]))
+                      episode_id=int(self._episode_id[slot]), start_step=int(self._start_step[slot]),
+                      reset_seed=int(self._seed[slot]))
         for f in _FIELDS:
             pack(self._data[f][slot], getattr(seg, f))
+        if self._prefix[slot] is not None:
+            pack(self._prefix[slot], seg.prefix_action)
         return seg
+
+    def replay(self, sid: int) -> tuple[int, np.ndarray] | None:
+        """(reset seed, the episode's actions before the segment [start_step, *act_shape]) of
+        segment ``sid``; None where it cannot be re-simulated (see the module's docstring)."""
+        slot = int(self._slots([sid])[0])
+        prefix = self._prefix[slot]
+        return None if prefix is None else (int(self._seed[slot]), prefix)
 
     def recent_sids(self, episodes: int = 0) -> np.ndarray:
         """The pool's segments, or only those of its ``episodes`` most recent episodes."""

@@ -109,6 +109,7 @@ class RewardService:
         self._ack_pubs: dict = {}
         self._metrics_due = 0.0
         self._warm: tuple[int, int] | None = None   # (model version, pool.next_sid) fully scored
+        self.repeated = acquisition.RepeatedPair(cfg.repeat_pair) if cfg.repeat_pair else None
         log.info("state %s: %d queries pending, %d answers (%d trainable), model v%s",
                  store.dir, len(self.book.pending), self.book.answered, len(self.labels),
                  self.model.version if self.model else "-")
@@ -391,7 +392,8 @@ class RewardService:
             cfg.acquisition, n, self.pool, self.rng, oversampling=cfg.oversampling,
             recent_episodes=cfg.near_on_policy_episodes,
             pair_probs=self._pair_probs if self.model is not None else None,
-            segment_features=self._segment_features, labelled_pairs=self._labelled_pair_features)
+            segment_features=self._segment_features, labelled_pairs=self._labelled_pair_features,
+            repeated=self.repeated)
         if chosen is None:
             return []
         version = self.model.version if self.model else 0
@@ -407,6 +409,8 @@ class RewardService:
         for q in queries:
             self._issued_pub.put(q)
         self.counts["acquisitions"] += 1
+        if self.repeated is not None:
+            self.repeated.count(chosen.left, chosen.right)
         return queries
 
     def _pair_probs(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -435,8 +439,12 @@ class RewardService:
     def publish_metrics(self) -> None:
         self._metrics_due = time.monotonic() + self.cfg.metrics_interval_s
         self.store.save_env_steps(self.env_steps)
+        self._metrics_pub.put(Metrics(role=ROLE, step=self.book.answered, values=self.metric_values()))
+
+    def metric_values(self) -> dict[str, float]:
+        """What :meth:`publish_metrics` sends."""
         book, fit_ = self.book, self.last_fit
-        values = {
+        return {
             "labels": book.answered,
             "labels_trainable": len(self.labels),
             "skipped": book.skipped,
@@ -469,6 +477,6 @@ class RewardService:
             **self.pool.stats,
             "env_steps": self.env_steps,
             **self.counts,
+            **(self.repeated.metrics() if self.repeated is not None else {}),
             **self.bus.refusals.as_metrics(),
         }
-        self._metrics_pub.put(Metrics(role=ROLE, step=book.answered, values=values))

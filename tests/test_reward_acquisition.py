@@ -9,9 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from pbrl import schema as S
+from pbrl.config import ConfigError, from_dict
 from pbrl.reward_nets import RewardEnsemble
 from reward_service import acquisition as A
 from reward_service.config import RewardServiceConfig
+from reward_service.pool import SegmentPool
 from reward_service.training import PairData, fit, preference_logits
 
 torch.set_num_threads(1)
@@ -374,3 +377,155 @@ def test_batchbald_of_a_fitted_ensemble_asks_about_fifty_copies_once_top_k_bald_
 def test_bald_asks_about_fifty_copies_of_a_pair_at_most_once_uniform_repeatedly():
     assert _active_loop("bald") == 1  # at most once; this pair is worth asking about once
     assert _active_loop("uniform") >= 5
+
+
+# ---------------------------------------------------------------------- Repeated CartPole
+
+
+def _segment_pool(episodes: int = 20, steps: int = 25, h: int = 5, capacity: int = 1000, pool=None, first: int = 0):
+    """A real pool (or ``pool``, extended) with episodes first.. of ``steps`` steps cut into
+    segments of ``h``; obs [episode, step] identify each step."""
+    pool = SegmentPool(h, capacity) if pool is None else pool
+    for e in range(first, first + episodes):
+        c = S.TrajectoryChunk(env_id="Toy-v0")
+        S.pack(np.stack([np.full(steps, e), np.arange(steps)], 1).astype(np.float32), c.obs)
+        S.pack(np.zeros((steps, 1), np.float32), c.action)
+        S.pack(np.zeros(steps, np.float32), c.env_reward)
+        S.pack(np.arange(steps) == steps - 1, c.terminated)
+        S.pack(np.zeros(steps, bool), c.truncated)
+        S.pack(np.full(steps, e, np.int64), c.episode_id)
+        S.pack(np.arange(steps, dtype=np.int64), c.episode_step)
+        pool.add_chunk(c, "actor-0")
+    return pool
+
+
+def _choose_repeated(name, pool, rng, repeated, pair_probs=None, m=10, oversampling=5):
+    chosen = A.choose(name, m, pool, rng, oversampling=oversampling, recent_episodes=3, pair_probs=pair_probs,
+                      segment_features=_no_features, labelled_pairs=_no_features, repeated=repeated)
+    repeated.count(chosen.left, chosen.right)
+    return chosen
+
+
+def _first_candidate(pool, rng_seed, m=10, oversampling=5):
+    """The documented fixed pair: the first candidate the first acquisition draws."""
+    left, right = pool.draw_pairs(m * oversampling, np.random.default_rng(rng_seed))
+    return int(left[0]), int(right[0])
+
+
+def test_repeat_pair_is_validated_by_name():
+    assert RewardServiceConfig().repeat_pair == 0 and RewardServiceConfig(repeat_pair=50).repeat_pair == 50
+    for bad in (-1, True, 2.5, "50", 10**6):
+        with pytest.raises(ConfigError, match=r"repeat_pair must be a whole number in \[0, 100000\]"):
+            RewardServiceConfig(repeat_pair=bad)
+    cfg = from_dict(RewardServiceConfig, {"repeat_pair": "30"}, "reward_service")   # --set gives text
+    assert cfg.repeat_pair == 30
+
+
+def test_uniform_asks_the_repeated_pair_in_proportion_to_its_copies():
+    pool = _segment_pool()                  # 100 segments
+    n_seg, copies, m, oversampling, rounds = len(pool), 30, 10, 5, 400
+    cands = m * oversampling
+    rep = A.RepeatedPair(copies)
+    rng = np.random.default_rng(0)
+    for _ in range(rounds):
+        chosen = _choose_repeated("uniform", pool, rng, rep, m=m, oversampling=oversampling)
+        assert len(chosen.left) == m
+    assert (rep.left, rep.right) == _first_candidate(pool, 0) and rep.pairs == 1
+    # m of the cands + copies candidates are taken uniformly without replacement (hypergeometric);
+    # an ordinary candidate is the pair (either order) with chance q; the first round also has the
+    # drawn original among its candidates
+    q = 2 / (n_seg * (n_seg - 1))
+    total = cands + copies
+    p = (copies + cands * q) / total
+    first = (copies + 1 + (cands - 1) * q) / total
+    expected = m * (first + (rounds - 1) * p)
+    var = rounds * m * p * (1 - p) * (total - m) / (total - 1)
+    assert abs(rep.asked - expected) < 5 * np.sqrt(var), (rep.asked, expected, np.sqrt(var))
+    assert rep.queries == rounds * m
+    assert rep.metrics()["repeat_pair/fraction"] == pytest.approx(copies / total, abs=0.04)
+    assert rep.asked_again == rep.asked - 1
+
+
+def test_disagreement_counts_the_repeated_pair_exactly_while_the_model_disputes_it():
+    pool = _segment_pool()
+    pair = _first_candidate(pool, 7, m=4)
+    is_pair = lambda l, r: ((l == pair[0]) & (r == pair[1])) | ((l == pair[1]) & (r == pair[0]))  # noqa: E731
+
+    def disputed(left, right):   # confident 2 against 2 on the pair (std 0.49), mild elsewhere (0.1)
+        d = np.where(is_pair(left, right), 0.49, 0.1)
+        return 0.5 + np.stack([d, d, -d, -d])
+
+    def settled(left, right):    # every member sure of the pair, mild disagreement elsewhere
+        d = np.where(is_pair(left, right), 0.0, 0.1)
+        return np.where(is_pair(left, right), 0.99, 0.5 + np.stack([d, d, -d, -d]))
+
+    rep = A.RepeatedPair(30)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        chosen = _choose_repeated("disagreement", pool, rng, rep, pair_probs=disputed, m=4)
+        assert is_pair(chosen.left, chosen.right).all()   # all four of the top scores are copies
+    assert (rep.left, rep.right) == pair
+    assert (rep.asked, rep.asked_again, rep.queries) == (12, 11, 12)
+    for _ in range(2):
+        chosen = _choose_repeated("disagreement", pool, rng, rep, pair_probs=settled, m=4)
+        assert not is_pair(chosen.left, chosen.right).any()
+    metrics = rep.metrics()
+    counts = [metrics[f"repeat_pair/{k}"] for k in ("asked", "asked_again", "queries")]
+    assert counts == [12, 11, 20]
+    assert metrics["repeat_pair/fraction"] == pytest.approx(12 / 20)
+    assert metrics["repeat_pair/pairs"] == 1 and metrics["repeat_pair/copies"] == 30
+
+
+def test_a_repeated_pair_that_left_the_pool_is_replaced_and_counted_afresh():
+    import copy
+
+    pool = _segment_pool(episodes=4, capacity=20)
+    rep = A.RepeatedPair(30)
+
+    def disputed(left, right):   # whatever the pair is now: the model disputes it
+        d = np.where(((left == rep.left) & (right == rep.right)), 0.49, 0.1)
+        return 0.5 + np.stack([d, d, -d, -d])
+
+    rng = np.random.default_rng(1)
+    _choose_repeated("disagreement", pool, rng, rep, pair_probs=disputed, m=4)
+    old = (rep.left, rep.right)
+    assert (rep.asked, rep.asked_again) == (4, 3)
+    _segment_pool(episodes=4, capacity=20, pool=pool, first=4)   # 20 new segments fill the ring
+    assert pool.oldest_sid > max(old)
+    first = pool.draw_pairs(4 * 5, copy.deepcopy(rng))
+    _choose_repeated("disagreement", pool, rng, rep, pair_probs=disputed, m=4)
+    assert (rep.left, rep.right) == (int(first[0][0]), int(first[1][0])) and rep.pairs == 2
+    assert (rep.asked, rep.asked_again, rep.queries) == (8, 6, 8)
+
+
+def test_the_reward_service_reports_how_often_its_queries_asked_the_repeated_pair(tmp_path, run_id):
+    from pbrl.bus import Bus
+    from pbrl.config import BusConfig
+    from pbrl.ports import free_port
+    from reward_service.service import RewardService
+    from reward_service.store import StateStore
+
+    cfg = RewardServiceConfig(repeat_pair=40, acquisition="uniform", acquisition_size=5, oversampling=2,
+                              segment_length=5, seed=3)
+    store = StateStore(tmp_path / "state")
+    bus = Bus(BusConfig(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_port()}"]), run_id,
+              role="reward-service", process_id="reward")
+    try:
+        service = RewardService(cfg, bus, store)
+        _segment_pool(pool=service.pool)
+        pair = _first_candidate(service.pool, cfg.seed, m=5, oversampling=2)
+        key = {(int(service.pool.segment(s).episode_id), int(service.pool.segment(s).start_step)) for s in pair}
+        issued = [q for _ in range(20) for q in service.acquire(5)]
+        asked = sum({(q.left.episode_id, q.left.start_step), (q.right.episode_id, q.right.start_step)} == key
+                    for q in issued)
+        service.publish_metrics()   # what it publishes is metric_values()
+        values = service.metric_values()
+        assert values["repeat_pair/asked"] == asked > 0 and values["repeat_pair/queries"] == len(issued) == 100
+        assert values["repeat_pair/asked_again"] == asked - 1
+        assert values["repeat_pair/fraction"] == pytest.approx(asked / 100)
+        off = RewardService(RewardServiceConfig(), bus, StateStore(tmp_path / "off"))
+        assert not any(k.startswith("repeat_pair/") for k in off.metric_values())
+        off.store.close()
+    finally:
+        bus.close()
+        store.close()

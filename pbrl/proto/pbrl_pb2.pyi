@@ -59,7 +59,7 @@ class NamedArray(_message.Message):
     def __init__(self, name: _Optional[str] = ..., array: _Optional[_Union[Array, _Mapping]] = ...) -> None: ...
 
 class TrajectoryChunk(_message.Message):
-    __slots__ = ("header", "env_id", "env_index", "obs", "action", "env_reward", "terminated", "truncated", "episode_id", "episode_step", "policy_version", "next_obs_step", "next_obs", "qpos", "qvel", "sim_time", "log_prob", "end")
+    __slots__ = ("header", "env_id", "env_index", "obs", "action", "env_reward", "terminated", "truncated", "episode_id", "episode_step", "policy_version", "next_obs_step", "next_obs", "qpos", "qvel", "sim_time", "log_prob", "reset_seed", "success", "end")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     ENV_INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -77,6 +77,8 @@ class TrajectoryChunk(_message.Message):
     QVEL_FIELD_NUMBER: _ClassVar[int]
     SIM_TIME_FIELD_NUMBER: _ClassVar[int]
     LOG_PROB_FIELD_NUMBER: _ClassVar[int]
+    RESET_SEED_FIELD_NUMBER: _ClassVar[int]
+    SUCCESS_FIELD_NUMBER: _ClassVar[int]
     END_FIELD_NUMBER: _ClassVar[int]
     header: Header
     env_id: str
@@ -95,8 +97,10 @@ class TrajectoryChunk(_message.Message):
     qvel: Array
     sim_time: Array
     log_prob: Array
+    reset_seed: Array
+    success: Array
     end: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., env_id: _Optional[str] = ..., env_index: _Optional[int] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., action: _Optional[_Union[Array, _Mapping]] = ..., env_reward: _Optional[_Union[Array, _Mapping]] = ..., terminated: _Optional[_Union[Array, _Mapping]] = ..., truncated: _Optional[_Union[Array, _Mapping]] = ..., episode_id: _Optional[_Union[Array, _Mapping]] = ..., episode_step: _Optional[_Union[Array, _Mapping]] = ..., policy_version: _Optional[_Union[Array, _Mapping]] = ..., next_obs_step: _Optional[_Union[Array, _Mapping]] = ..., next_obs: _Optional[_Union[Array, _Mapping]] = ..., qpos: _Optional[_Union[Array, _Mapping]] = ..., qvel: _Optional[_Union[Array, _Mapping]] = ..., sim_time: _Optional[_Union[Array, _Mapping]] = ..., log_prob: _Optional[_Union[Array, _Mapping]] = ..., end: _Optional[int] = ...) -> None: ...
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., env_id: _Optional[str] = ..., env_index: _Optional[int] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., action: _Optional[_Union[Array, _Mapping]] = ..., env_reward: _Optional[_Union[Array, _Mapping]] = ..., terminated: _Optional[_Union[Array, _Mapping]] = ..., truncated: _Optional[_Union[Array, _Mapping]] = ..., episode_id: _Optional[_Union[Array, _Mapping]] = ..., episode_step: _Optional[_Union[Array, _Mapping]] = ..., policy_version: _Optional[_Union[Array, _Mapping]] = ..., next_obs_step: _Optional[_Union[Array, _Mapping]] = ..., next_obs: _Optional[_Union[Array, _Mapping]] = ..., qpos: _Optional[_Union[Array, _Mapping]] = ..., qvel: _Optional[_Union[Array, _Mapping]] = ..., sim_time: _Optional[_Union[Array, _Mapping]] = ..., log_prob: _Optional[_Union[Array, _Mapping]] = ..., reset_seed: _Optional[_Union[Array, _Mapping]] = ..., success: _Optional[_Union[Array, _Mapping]] = ..., end: _Optional[int] = ...) -> None: ...
 
 class PolicyWeights(_message.Message):
     __slots__ = ("header", "version", "algo", "spec_json", "tensors", "learner_step", "env_steps", "end")
@@ -195,7 +199,7 @@ class RewardPredictReply(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., model_version: _Optional[int] = ..., member_reward: _Optional[_Union[Array, _Mapping]] = ..., mean: _Optional[_Union[Array, _Mapping]] = ..., std: _Optional[_Union[Array, _Mapping]] = ..., error: _Optional[str] = ..., end: _Optional[int] = ...) -> None: ...
 
 class Segment(_message.Message):
-    __slots__ = ("source_id", "env_index", "episode_id", "start_step", "obs", "action", "env_reward", "qpos", "qvel", "sim_time")
+    __slots__ = ("source_id", "env_index", "episode_id", "start_step", "obs", "action", "env_reward", "qpos", "qvel", "sim_time", "reset_seed", "prefix_action")
     SOURCE_ID_FIELD_NUMBER: _ClassVar[int]
     ENV_INDEX_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -206,6 +210,8 @@ class Segment(_message.Message):
     QPOS_FIELD_NUMBER: _ClassVar[int]
     QVEL_FIELD_NUMBER: _ClassVar[int]
     SIM_TIME_FIELD_NUMBER: _ClassVar[int]
+    RESET_SEED_FIELD_NUMBER: _ClassVar[int]
+    PREFIX_ACTION_FIELD_NUMBER: _ClassVar[int]
     source_id: str
     env_index: int
     episode_id: int
@@ -216,7 +222,9 @@ class Segment(_message.Message):
     qpos: Array
     qvel: Array
     sim_time: Array
-    def __init__(self, source_id: _Optional[str] = ..., env_index: _Optional[int] = ..., episode_id: _Optional[int] = ..., start_step: _Optional[int] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., action: _Optional[_Union[Array, _Mapping]] = ..., env_reward: _Optional[_Union[Array, _Mapping]] = ..., qpos: _Optional[_Union[Array, _Mapping]] = ..., qvel: _Optional[_Union[Array, _Mapping]] = ..., sim_time: _Optional[_Union[Array, _Mapping]] = ...) -> None: ...
+    reset_seed: int
+    prefix_action: Array
+    def __init__(self, source_id: _Optional[str] = ..., env_index: _Optional[int] = ..., episode_id: _Optional[int] = ..., start_step: _Optional[int] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., action: _Optional[_Union[Array, _Mapping]] = ..., env_reward: _Optional[_Union[Array, _Mapping]] = ..., qpos: _Optional[_Union[Array, _Mapping]] = ..., qvel: _Optional[_Union[Array, _Mapping]] = ..., sim_time: _Optional[_Union[Array, _Mapping]] = ..., reset_seed: _Optional[int] = ..., prefix_action: _Optional[_Union[Array, _Mapping]] = ...) -> None: ...
 
 class PreferenceQuery(_message.Message):
     __slots__ = ("header", "query_id", "model_version", "acquisition", "score", "env_id", "left", "right", "lease_expires_ns", "end")
