@@ -3,13 +3,16 @@ gymnasium), so a supervisor can check a run's settings without loading the label
 
 from __future__ import annotations
 
+import ipaddress
 from dataclasses import dataclass
+from pathlib import Path
 
 from pbrl.config import ConfigError
 
 SCRIPTED = ("oracle", "stochastic", "myopic", "mistake", "skip", "equal")
 TEACHERS = (*SCRIPTED, "human")
 LABEL_REWARDS = ("env", "failure")
+MAX_INSTRUCTIONS = 2000
 
 
 @dataclass
@@ -32,6 +35,7 @@ class LabelerConfig:
     ack_timeout_s: float = 5.0    # how long to wait for the service's LabelAck
     max_labels: int = 0           # stop after this many accepted labels (0: run until stopped)
     # human web page
+    instructions: str = ""        # the task, shown to annotators above the clips (plain text)
     host: str = "127.0.0.1"
     port: int = 8000
     token: str = ""               # required from every page request when set; generated for non-loopback binds
@@ -79,3 +83,34 @@ class LabelerConfig:
             raise bad("jpeg_quality", f"must be 1..95, not {self.jpeg_quality}")
         if not 0 <= self.port <= 65535:
             raise bad("port", f"must be 0..65535 (0: any free port), not {self.port}")
+        if len(self.instructions) > MAX_INSTRUCTIONS:
+            raise bad("instructions", f"has {len(self.instructions)} characters: at most "
+                      f"{MAX_INSTRUCTIONS} (a sentence or two that says what makes a clip better)")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def page_url(host: str, port: int) -> str:
+    """The address to open the page at when it is bound to ``host``:``port`` (a wildcard bind is
+    opened via loopback)."""
+    shown = {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+    return f"http://[{shown}]:{port}/" if ":" in shown else f"http://{shown}:{port}/"
+
+
+def page_notice(section: dict, labeler_id: str, log: Path) -> str:
+    """The line a supervisor prints for a human labeler it starts with this ``labeler:`` section,
+    whose output goes to ``log``."""
+    host, port, token = section["host"], section["port"], section["token"]
+    if not port:
+        return f"labeling page ({labeler_id}): on a free port; its URL is printed in {log}"
+    line = f"labeling page ({labeler_id}): {page_url(host, port)}"
+    if not token and not is_loopback(host):
+        line += f" (the page asks for the token printed in {log})"
+    return line

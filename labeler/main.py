@@ -3,6 +3,7 @@
     pbrl labeler --run RUN --teacher oracle                 # or stochastic|myopic|mistake|skip|equal
     pbrl labeler --run RUN --teacher mistake --set epsilon=0.2 --set seed=3
     pbrl labeler --run RUN --teacher human --port 8000      # the labeling page on 127.0.0.1:8000
+    pbrl labeler --run RUN --teacher human --instructions "prefer the clip that hops forward faster"
 
 A scripted labeler pulls a query (leased to it), labels it from the environment reward carried in
 the segments and publishes the Label on labels/<id>; the reward service acks each one. Settings
@@ -10,7 +11,8 @@ come from the ``labeler:`` section of --config, then --set, then the flags here.
 
 The human page serves several annotators at once: each gives a name and labels as
 ``<id>.<name>``, holding its own leases. Binding --host to anything but loopback requires a
-token (--token, or one is generated and printed) that the page asks for.
+token (--token, or one is generated and printed) that the page asks for. The page's URL is printed
+at start.
 """
 
 from __future__ import annotations
@@ -79,11 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", help="human page: address to bind (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="human page: port (default 8000; 0 picks a free one)")
     parser.add_argument("--token", help="human page: token the page must send (required off loopback)")
+    parser.add_argument("--instructions", help="human page: the task, shown to annotators above the "
+                                               "clips (e.g. \"prefer the clip that hops forward faster\")")
     parser.add_argument("--max-labels", type=int, help="stop after this many accepted labels")
     parser.add_argument("--acks-file", help="scripted: append each accepted ack to this JSONL file")
     args = parser.parse_args(argv)
     cfg = role_config(args, "labeler", LabelerConfig, teacher=args.teacher, seed=args.seed,
-                      host=args.host, port=args.port, token=args.token, max_labels=args.max_labels)
+                      host=args.host, port=args.port, token=args.token, max_labels=args.max_labels,
+                      instructions=args.instructions)
     labeler_id = f"labeler-{cfg.teacher}" if args.id == _ID_TEMPLATE else args.id
     try:
         check_name("labeler id (--id)", labeler_id)

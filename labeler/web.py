@@ -9,6 +9,7 @@ a person does not wait for a render.
 HTTP API (JSON; every /api request carries ``X-Pbrl-Token`` when a token is set):
 
     POST /api/join   {"name": "alice", "key": optional, to resume}  -> {"key", "labeler_id"}
+    GET  /api/status                 -> {"labeler", "prefetch", "render_errors", "instructions"}
     GET  /api/next?key=K&wait=S      -> {"query": {...}} or {"waiting": true}; long-polls S seconds;
                                         "render_error" once when a query for K could not be shown
     GET  /api/clip?key=K&query=Q&side=left|right                     -> the clip's JPEG strip
@@ -20,15 +21,19 @@ ask for one. Binding to a non-loopback address without a token generates one (pr
 What it refuses: a body without a non-negative ``Content-Length`` of at most 4 KiB; a name that is
 not 1-32 of ``[A-Za-z0-9_-]`` (nothing after it, not even a newline). A connection that stalls
 for SOCKET_TIMEOUT_S is dropped, and past MAX_HANDLERS connections at once the next one gets 503.
-A query whose env id gymnasium has not registered never gets here (QueryDesk.pull refuses it: an
-id like ``module:Env`` would import that module); one that cannot be rendered is declined (SKIP)
-and the annotator's page is told why.
+A query whose env id pbrl cannot build never gets here (QueryDesk.pull refuses it: an id like
+``module:Env`` would import that module); one that cannot be rendered (labeler/render.py: neither
+physics state nor a reset seed, an env that is not deterministic from its seed and actions) is
+declined (SKIP) and the annotator's page is told why.
+
+The page shows the run's ``instructions`` above the clips (as text), the budget's progress from
+the service's acks (labels_total / budget_total, queue length), and lets a person replay the clips
+or slow them down (0.25x, 0.5x, 1x).
 """
 
 from __future__ import annotations
 
 import hmac
-import ipaddress
 import json
 import logging
 import re
@@ -47,7 +52,7 @@ from pbrl.config import ConfigError
 from pbrl.process import StopSignal
 from pbrl.schema import Choice, PreferenceQuery
 
-from labeler.config import LabelerConfig
+from labeler.config import LabelerConfig, is_loopback, page_url
 from labeler.queries import QueryDesk
 from labeler.render import Clip, ClipRenderer
 
@@ -65,15 +70,6 @@ _LEASE_MARGIN_NS = 5_000_000_000  # a prepared query this close to its lease's e
 _MAX_WAIT_S = 20.0
 SOCKET_TIMEOUT_S = 10.0   # a client that sends or reads nothing for this long is dropped
 MAX_HANDLERS = 16         # connections handled at once; the next one gets 503
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 @dataclass
@@ -379,7 +375,8 @@ class Handler(BaseHTTPRequestHandler):
         try:
             if url.path == "/api/status":
                 self._json(HTTPStatus.OK, {"labeler": page.base_id, "prefetch": page.cfg.prefetch,
-                                           "render_errors": page.render_errors})
+                                           "render_errors": page.render_errors,
+                                           "instructions": page.cfg.instructions})
             elif url.path == "/api/next":
                 a = page.annotator(params.get("key", ""))
                 wait = min(max(float(params.get("wait", 0)), 0.0), _MAX_WAIT_S)
@@ -467,8 +464,7 @@ def serve(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal) -> No
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
                               name="http", daemon=True)
     thread.start()
-    shown = "127.0.0.1" if cfg.host in ("0.0.0.0", "::") else cfg.host
-    print(f"labeling page on http://{shown}:{server.port}/ (bound to {cfg.host})", flush=True)
+    print(f"labeling page on {page_url(cfg.host, server.port)} (bound to {cfg.host})", flush=True)
     if generated:
         print(f"token (the page asks for it): {token}", flush=True)
     try:

@@ -31,6 +31,9 @@ COMMANDS = {
     "tensorboard": ("deploy.tensorboard:main",
                     "TensorBoard scalars of a live run (--run) or of a log (FILE)"),
     "report": ("pbrl.report:main", "PNG plots and a text summary of a run from its log"),
+    "sweep": ("deploy.sweep:main", "a grid of pbrl local runs (settings x seeds), resumable"),
+    "sweep report": ("deploy.sweep:report_main",
+                     "per setting over seeds: returns, AUC, success (mean, CI, IQM); PNG curves"),
     "log info": ("pbrl.logfile:info_main", "topics, message counts, time span, config"),
     "log recover": ("pbrl.logfile:recover_main",
                     "rewrite a killed recorder's file as a valid indexed one"),
@@ -41,6 +44,7 @@ GROUPS = {
     "offline": "refit the reward model or train a policy from a run's log",
     "log": "inspect or repair MCAP logs",
     "state": "inspect or repair a reward service's state directory",
+    "sweep": "run a sweep file's grid of runs (pbrl sweep SWEEP.yaml), or report on one (report DIR)",
 }
 
 
@@ -52,13 +56,16 @@ def build_parser() -> argparse.ArgumentParser:
     groups = {}
     for name, (_, text) in COMMANDS.items():
         group, _, action = name.partition(" ")
-        if not action:
+        if not action and name not in GROUPS:
             sub.add_parser(name, help=text, add_help=False)
             continue
         if group not in groups:
             p = sub.add_parser(group, help=GROUPS[group])
-            groups[group] = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-        groups[group].add_parser(action, help=text, add_help=False)
+            # a group that is a command too (pbrl sweep FILE) needs no action
+            groups[group] = p.add_subparsers(dest="action", required=group not in COMMANDS,
+                                             metavar="ACTION")
+        if action:
+            groups[group].add_parser(action, help=text, add_help=False)
     return parser
 
 

@@ -101,6 +101,7 @@ class DMCEnv(gym.Env):
         return self._env.physics.render(self.height, self.width, camera_id=self.camera_id)
 
     def close(self):
+        self._env.physics.free()   # its render contexts, before the interpreter's exit tears EGL down
         self._env.close()
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import socket
 import time
 import urllib.error
@@ -178,9 +179,10 @@ def test_queries_that_cannot_be_shown_are_refused_and_the_page_goes_on(procs, ro
         errors += [reply["render_error"]] if "render_error" in reply else []
         shown = reply.get("query")
     assert shown["query_id"] == "q-0002", shown
-    assert "'not.a.module:Env' is not a registered gymnasium" in procs.output(labeler)
+    assert "'not.a.module:Env' is not an env pbrl can build" in procs.output(labeler)
     assert len(errors) == 1 and errors[0].startswith("query q-0001 could not be shown (skipped)")
-    assert "'CartPole-v1' is not a MuJoCo env" in errors[0], errors
+    # HalfCheetah's segments (qpos of 9, obs of 17) claimed to be CartPole's
+    assert "neither re-rendered nor re-simulated" in errors[0] and "wrong env_id?" in errors[0], errors
     assert json.loads(request(port, "/api/status")[1])["render_errors"] == 1
     wait_output(procs, server, "label q-0001 by web.alice (human) SKIP", 10)
     assert "label q-0000" not in procs.output(server)
@@ -295,3 +297,94 @@ def test_person_labels_queries_of_the_real_reward_service(procs, router, run_id,
         assert ack is not None and ack.msg.accepted and ack.msg.query_id == shown["query_id"], ack
         carol.wait_for_function("document.getElementById('status').textContent === 'Saved.'",
                                 timeout=15_000)
+
+
+INSTRUCTIONS = 'prefer the clip that runs forward faster <b>without</b> flipping & "falling"'
+
+
+def playback_advance(page, seconds: float = 1.0) -> float:
+    """Clip seconds played over ``seconds`` of wall time."""
+    before = page.evaluate("window.pbrl.playback.position_s")
+    time.sleep(seconds)
+    return page.evaluate("window.pbrl.playback.position_s") - before
+
+
+@pytest.mark.timeout(120)
+def test_page_shows_the_task_the_budget_and_replays_clips_slower(procs, router, run_id, chromium):
+    """The URL is printed at start; the page on loopback asks no token; the run's instructions
+    stand above the clips as text; the budget's progress comes from the service's acks; a person
+    can slow the clips down and replay them from the start."""
+    start_server(procs, router, run_id, 6)    # budget_total 100
+    proc, port = start_page(procs, router, run_id, "--port", "0", "--instructions", INSTRUCTIONS)
+    url = f"http://127.0.0.1:{port}/"
+    assert procs.output(proc).startswith(f"labeling page on {url} (bound to 127.0.0.1)\n")
+    page = chromium.new_page()
+    page.goto(url)
+    page.wait_for_function("document.getElementById('name') !== null")
+    assert not page.is_visible("#token"), "the token field shows on a loopback page that needs none"
+    page.fill("#name", "erin")
+    page.click("#join button[type=submit]")
+    page.wait_for_function("window.pbrl.current !== null", timeout=45_000)
+
+    assert page.inner_text("#instructions") == f"Task: {INSTRUCTIONS}"
+    assert page.eval_on_selector("#instructions", "e => e.children.length") == 0, "markup was rendered"
+    assert page.locator("#instructions").bounding_box()["y"] < page.locator("#clip-left").bounding_box()["y"]
+    assert page.inner_text("#progress") == "you: 0 labels · run: no labels acknowledged yet"
+    assert not page.is_visible("#budget-bar")
+
+    assert page.get_attribute(".speed[data-speed='1']", "aria-pressed") == "true"
+    assert 0.7 < playback_advance(page) < 1.3
+    page.click(".speed[data-speed='0.25']")
+    assert page.get_attribute(".speed[data-speed='0.25']", "aria-pressed") == "true"
+    assert page.get_attribute(".speed[data-speed='1']", "aria-pressed") == "false"
+    assert 0.15 < playback_advance(page) < 0.35
+    frames_slow = len(set(frames_of(page, "left", count=3, pause=0.3)))
+    assert frames_slow >= 2, "the clip stopped instead of playing slower"
+    page.click("#btn-replay")
+    assert page.evaluate("window.pbrl.playback.position_s") < 0.1
+    page.wait_for_function("document.getElementById('clip-left').dataset.frame === '0'", timeout=5_000)
+    page.keyboard.press("r")
+    assert page.evaluate("window.pbrl.playback.position_s") < 0.1
+
+    page.keyboard.press("ArrowLeft")
+    page.wait_for_function("document.getElementById('progress').textContent"
+                           ".startsWith('you: 1 labels · run: 1 / 100 labels (1%), ')", timeout=15_000)
+    assert re.fullmatch(r"you: 1 labels · run: 1 / 100 labels \(1%\), \d+ queries waiting",
+                        page.inner_text("#progress")), page.inner_text("#progress")
+    assert page.is_visible("#budget-bar")
+    assert page.eval_on_selector("#budget-bar", "e => [e.value, e.max]") == [1, 100]
+    page.wait_for_function("window.pbrl.current !== null", timeout=45_000)
+    assert page.evaluate("window.pbrl.playback.speed") == 0.25, "the chosen speed did not carry over"
+
+
+@pytest.mark.timeout(60)
+def test_the_token_field_shows_where_the_page_needs_a_token(procs, router, run_id, chromium):
+    port = free_port()
+    start_page(procs, router, run_id, "--host", "0.0.0.0", "--port", str(port))
+    page = chromium.new_page()
+    page.goto(f"http://127.0.0.1:{port}/")
+    page.wait_for_selector("#token", state="visible", timeout=10_000)
+    assert "needs its token" in page.inner_text("#join-error")
+
+
+@pytest.mark.timeout(120)
+def test_pbrl_local_prints_the_labeling_page_url_at_start(procs, tmp_path):
+    port = free_port()
+    local = procs.pbrl("local", "--runs-dir", str(tmp_path / "runs"), "--run", "page", "--teacher", "human",
+                       "--steps", "2000", "--budget", "10", "--set", f"labeler.port={port}",
+                       "--set", "labeler.instructions=prefer the upright pendulum", name="local")
+    url = f"http://127.0.0.1:{port}/"
+    wait_output(procs, local, f"labeling page (labeler-human): {url}\n", 30)
+    deadline = time.monotonic() + 60
+    while True:   # the printed URL is the page the run's labeler serves
+        try:
+            status, body = request(port, "/api/status")
+            break
+        except OSError:
+            assert local.poll() is None, procs.output(local)
+            assert time.monotonic() < deadline, f"nothing serves {url}:\n{procs.output(local)[-3000:]}"
+            time.sleep(0.2)
+    assert status == 200 and json.loads(body) == {
+        "labeler": "labeler-human", "prefetch": 1, "render_errors": 0,
+        "instructions": "prefer the upright pendulum"}, body
+    procs.stop(local, signal.SIGINT, timeout=60)

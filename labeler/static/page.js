@@ -1,13 +1,19 @@
 // The labeling page: join with a name (and the token when the labeler asks for one), then label
-// pairs of looping clips with the buttons or the keys  <-  ->  =  s.
+// pairs of looping clips with the buttons or the keys  <-  ->  =  s;  r replays both clips from the
+// start, and the speed buttons slow them down.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 const store = window.sessionStorage;
 const nowMs = () => performance.timeOrigin + performance.now();  // wall clock, sub-ms
 
+const SPEEDS = [0.25, 0.5, 1];
+// where both clips are: seconds of clip time since the start (they play in step), at what speed
+const playback = { speed: SPEEDS.includes(Number(store.getItem("pbrl.speed")))
+  ? Number(store.getItem("pbrl.speed")) : 1, position_s: 0, last_ms: null };
+
 // Read by tests and the benchmark: the query on screen and when each one became ready.
-window.pbrl = { labelerId: null, current: null, timings: [], lastAnswerMs: null };
+window.pbrl = { labelerId: null, current: null, timings: [], lastAnswerMs: null, playback };
 
 let key = store.getItem("pbrl.key");
 let busy = false;
@@ -56,17 +62,42 @@ function showJoin(message, needToken) {
 
 function setProgress(p) {
   if (!p) return;
-  const service = p.labels_total === null ? "no labels acknowledged yet"
-    : `run: ${p.labels_total}${p.budget_total ? " / " + p.budget_total : ""} labels, ` +
-      `${p.queue_length} queries waiting`;
+  let service = "run: no labels acknowledged yet";
+  if (p.labels_total !== null) {
+    const budget = p.budget_total
+      ? ` / ${p.budget_total} labels (${Math.floor((100 * p.labels_total) / p.budget_total)}%)` : " labels";
+    service = `run: ${p.labels_total}${budget}, ${p.queue_length} queries waiting`;
+  }
   $("progress").textContent = `you: ${p.given} labels · ${service}`;
+  const bar = $("budget-bar");
+  bar.hidden = !p.budget_total;
+  if (p.budget_total) {
+    bar.max = p.budget_total;
+    bar.value = Math.min(p.labels_total, p.budget_total);
+  }
 }
+
+function setInstructions(text) {
+  $("instructions").textContent = text ? `Task: ${text}` : "";  // text, never markup
+  $("instructions").hidden = !text;
+}
+
+function setSpeed(speed) {
+  playback.speed = speed;
+  store.setItem("pbrl.speed", String(speed));
+  for (const b of document.querySelectorAll(".speed")) {
+    b.setAttribute("aria-pressed", String(Number(b.dataset.speed) === speed));
+  }
+}
+
+function replay() { playback.position_s = 0; }
 
 function setButtons(enabled) {
   for (const b of document.querySelectorAll(".buttons button")) b.disabled = !enabled;
 }
 
 async function join(name) {
+  setInstructions((await api("/api/status")).instructions);
   const r = await api("/api/join", { name, key });
   key = r.key;
   store.setItem("pbrl.key", key);
@@ -113,11 +144,14 @@ async function show(q) {
 
 function play(clips, width, height) {
   if (animation !== null) cancelAnimationFrame(animation);
-  const start = performance.now();
-  for (const [canvas] of clips) { canvas.width = width; canvas.height = height; }
+  playback.position_s = 0;
+  playback.last_ms = null;
+  for (const [canvas] of clips) { canvas.width = width; canvas.height = height; delete canvas.dataset.frame; }
   const draw = (now) => {
+    if (playback.last_ms !== null) playback.position_s += ((now - playback.last_ms) / 1000) * playback.speed;
+    playback.last_ms = now;
     for (const [canvas, bitmap, meta] of clips) {
-      const frame = Math.floor(((now - start) / 1000) * meta.fps) % meta.frames;
+      const frame = Math.floor(playback.position_s * meta.fps) % meta.frames;
       if (canvas.dataset.frame !== String(frame)) {
         canvas.getContext("2d").drawImage(bitmap, 0, frame * height, width, height, 0, 0, width, height);
         canvas.dataset.frame = String(frame);
@@ -153,6 +187,7 @@ const KEYS = { ArrowLeft: "left", ArrowRight: "right", "=": "equal", s: "skip", 
 
 document.addEventListener("keydown", (event) => {
   if ($("work").hidden || event.target.tagName === "INPUT" || event.repeat) return;
+  if (event.key === "r" || event.key === "R") { event.preventDefault(); replay(); return; }
   const choice = KEYS[event.key];
   if (choice) { event.preventDefault(); answer(choice); }
 });
@@ -160,6 +195,11 @@ document.addEventListener("keydown", (event) => {
 for (const button of document.querySelectorAll(".buttons button")) {
   button.addEventListener("click", () => answer(button.dataset.choice));
 }
+$("btn-replay").addEventListener("click", replay);
+for (const button of document.querySelectorAll(".speed")) {
+  button.addEventListener("click", () => setSpeed(Number(button.dataset.speed)));
+}
+setSpeed(playback.speed);
 
 $("join").addEventListener("submit", async (event) => {
   event.preventDefault();
