@@ -4,6 +4,7 @@
     iqm(x)                          interquartile mean: scipy.stats.trim_mean(x, 0.25), rliable's
                                     aggregate_iqm: floor(n/4) values cut from each end, the rest averaged
     bootstrap_ci(x, statistic=mean) percentile bootstrap interval of a statistic over the seeds
+    bootstrap_difference_ci(a, b)   the same for statistic(a) - statistic(b), two groups of seeds
 
 Numpy only (rliable itself pulls in pandas, statsmodels, arch and seaborn). Every function takes
 the values along the last axis, so a statistic applies to a batch of resamples at once.
@@ -76,3 +77,20 @@ def bootstrap_band(curves, resamples: int = DEFAULT_RESAMPLES, confidence: float
     tail = (1 - confidence) / 2 * 100
     low, high = np.percentile(means, [tail, 100 - tail], axis=0)
     return low, high
+
+
+def bootstrap_difference_ci(a, b, statistic: Callable = mean, resamples: int = DEFAULT_RESAMPLES,
+                            confidence: float = DEFAULT_CONFIDENCE,
+                            seed: int = DEFAULT_SEED) -> tuple[float, float]:
+    """The percentile bootstrap interval of ``statistic(a) - statistic(b)`` for two independent
+    groups of seeds, each resampled with replacement on its own: an interval that excludes 0 says
+    the two settings differ at that confidence."""
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if x.ndim != 1 or y.ndim != 1 or not x.size or not y.size:
+        raise ValueError("bootstrap_difference_ci takes two non-empty 1-d arrays of values")
+    rng = np.random.default_rng(seed)
+    diffs = (np.asarray(statistic(x[rng.integers(0, x.size, (resamples, x.size))]), float)
+             - np.asarray(statistic(y[rng.integers(0, y.size, (resamples, y.size))]), float))
+    tail = (1 - confidence) / 2 * 100
+    low, high = np.percentile(diffs, [tail, 100 - tail])
+    return float(low), float(high)

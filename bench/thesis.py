@@ -1,0 +1,156 @@
+"""The active-reward-modelling thesis's experiments, read from their sweeps: labels needed per
+acquisition function, and whether active selection beats uniform.
+
+    python bench/thesis.py cartpole [--run] [--quick] [--out DIR]    # experiments/thesis_cartpole.yaml
+    python bench/thesis.py lava [--run] [--quick] [--out DIR]        # experiments/thesis_lava_gridworld.yaml
+
+``--run`` first runs (or resumes) the sweep with ``pbrl sweep`` (a finished run is not rerun);
+without it the script reads what the sweep folder (default runs/sweeps/<name>) holds.
+``--quick`` runs 2 seeds instead of the file's.
+
+cartpole: the file runs every acquisition function with budgets of 10 and 20 labels, all asked
+early, the agent training on after them. A seed needs <= 10 labels when its 10-label run solves
+CartPole-v1 (an evaluation of 10 episodes with mean return >= 475), <= 20 when its 20-label run
+does, more than 20 otherwise (counted as 21 for the median, printed as ">20"). Prints, per
+function, the median over seeds and each seed's count. The goal: a median of <= 20 (the thesis
+needed about 30 with random acquisition).
+
+lava: labels at the first evaluation with return > 0.95 (the thesis's solved; never: infinite)
+and, because short runs may never solve, the labels that were informative: answers other than
+"equal", which on this gridworld's single-step clips means a pair with a goal or lava step in
+it. Prints per setting the mean with a 95% bootstrap interval over seeds, and each active
+function against uniform: the difference of means with its 95% bootstrap interval (an interval
+that excludes 0 is a measured difference).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import yaml
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
+
+from bench._common import machine  # noqa: E402
+from deploy.sweep import read_plan, read_run, run_finished  # noqa: E402
+from pbrl import schema as S  # noqa: E402
+from pbrl import stats  # noqa: E402
+from pbrl.logfile import LogReader  # noqa: E402
+
+EXPERIMENTS = {"cartpole": ("thesis_cartpole", 475.0), "lava": ("thesis_lava_gridworld", 0.95)}
+
+
+def run_sweep(name: str, out: Path, quick: bool) -> None:
+    path = Path(f"{REPO}/experiments/{name}.yaml")
+    if quick:   # the same sweep with 2 seeds, in a file beside its folder
+        values = yaml.safe_load(path.read_text())
+        values.update(name=f"{name}-quick", seeds=2)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out.parent / f"{out.name}.sweep.yaml"
+        path.write_text(yaml.safe_dump(values, sort_keys=False))
+    args = [sys.executable, "-m", "pbrl.cli", "sweep", str(path), "--out", str(out)]
+    started = time.monotonic()
+    subprocess.run(args, cwd=REPO, check=True)
+    print(f"sweep {name}: {time.monotonic() - started:.0f} s", flush=True)
+
+
+def finished_runs(out: Path):
+    """(setting name, seed, run folder, RunCurve) of every finished run of the sweep."""
+    plan = read_plan(out)
+    for entry in plan["runs"]:
+        run_dir = out / entry["run"]
+        if run_finished(run_dir):   # not a run still recording, or one stopped early
+            yield entry["setting"], int(entry["seed"]), run_dir, read_run(run_dir)
+
+
+def solved(curve, threshold: float, strictly: bool = False) -> bool:
+    return any(r > threshold if strictly else r >= threshold for r in curve.returns)
+
+
+def cartpole(out: Path, threshold: float) -> None:
+    # setting names are "acquisition=X,budget=N" (pbrl sweep names grid settings by their values)
+    needed: dict[str, dict[int, int]] = defaultdict(dict)
+    budgets_run: dict[tuple[str, int], set[int]] = defaultdict(set)
+    for setting, seed, _, curve in finished_runs(out):
+        parts = dict(part.split("=", 1) for part in setting.split(","))
+        acquisition, budget = parts["acquisition"], int(parts["budget"])
+        budgets_run[(acquisition, seed)].add(budget)
+        if solved(curve, threshold):
+            needed[acquisition][seed] = min(needed[acquisition].get(seed, budget), budget)
+    print(f"\nlabels needed to solve CartPole-v1 (eval mean return >= {threshold:g}), per seed: "
+          "the smallest budget whose run solved")
+    print(f"{'acquisition':>16}  {'median':>7}  {'solved <=10':>11}  {'<=20':>5}  per seed")
+    for acquisition in sorted({a for a, _ in budgets_run}):
+        seeds = sorted(s for a, s in budgets_run if a == acquisition and budgets_run[(a, s)] >= {10, 20})
+        if not seeds:
+            continue
+        counts = [needed[acquisition].get(s, 21) for s in seeds]
+        median = float(stats.np.median(counts))
+        shown = ">20" if median > 20 else f"{median:g}"
+        print(f"{acquisition:>16}  {shown:>7}  {sum(c <= 10 for c in counts):>11}  "
+              f"{sum(c <= 20 for c in counts):>5}  "
+              + " ".join(f"s{s}:{'>20' if c > 20 else c}" for s, c in zip(seeds, counts)))
+
+
+def informative_labels(run_dir: Path) -> int:
+    with LogReader(run_dir) as log:
+        return sum(1 for m in log.messages(["labels/*"])
+                   if m.msg is not None and m.msg.choice in (S.Choice.LEFT, S.Choice.RIGHT))
+
+
+def lava(out: Path, threshold: float) -> None:
+    by_setting: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for setting, seed, run_dir, curve in finished_runs(out):
+        reached = next((labels for r, labels in zip(curve.returns, curve.labels) if r > threshold), math.inf)
+        by_setting[setting]["labels_to_solve"].append(reached)
+        by_setting[setting]["informative"].append(informative_labels(run_dir))
+        by_setting[setting]["final"].append(curve.final_return)
+    print(f"\nlava gridworld: labels to solve (eval return > {threshold:g}; inf: never) and "
+          "informative labels (answers other than equal), over seeds")
+    print(f"{'setting':>16}  {'seeds':>5}  {'solved':>6}  {'median to solve':>15}  "
+          f"{'informative labels: mean [95% CI]':>34}")
+    for setting, values in sorted(by_setting.items()):
+        solve = values["labels_to_solve"]
+        informative = values["informative"]
+        low, high = stats.bootstrap_ci(informative)
+        print(f"{setting:>16}  {len(solve):>5}  {sum(math.isfinite(v) for v in solve):>6}  "
+              f"{float(stats.np.median(solve)):>15g}  "
+              f"{stats.mean(informative):>14.1f} [{low:.1f}, {high:.1f}]")
+    if "uniform" in by_setting:
+        base = by_setting["uniform"]["informative"]
+        print("\ninformative labels, active minus uniform: difference of means [95% bootstrap CI]")
+        for setting, values in sorted(by_setting.items()):
+            if setting == "uniform":
+                continue
+            low, high = stats.bootstrap_difference_ci(values["informative"], base)
+            verdict = "more" if low > 0 else "fewer" if high < 0 else "not distinguishable"
+            print(f"{setting:>16}  {stats.mean(values['informative']) - stats.mean(base):+6.1f} "
+                  f"[{low:+.1f}, {high:+.1f}]  {verdict}")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("experiment", choices=sorted(EXPERIMENTS))
+    p.add_argument("--run", action="store_true", help="run or resume the sweep first")
+    p.add_argument("--quick", action="store_true", help="with --run: 2 seeds")
+    p.add_argument("--out", help="the sweep folder (default runs/sweeps/<name>)")
+    args = p.parse_args()
+    name, threshold = EXPERIMENTS[args.experiment]
+    out = Path(args.out or f"{REPO}/runs/sweeps/{name}")
+    print(machine())
+    if args.run:
+        run_sweep(name, out, args.quick)
+    (cartpole if args.experiment == "cartpole" else lava)(out, threshold)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
