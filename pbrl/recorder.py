@@ -445,15 +445,27 @@ def run_recorder(cfg: BusConfig, run_id: str, out: str, process_id: str = "recor
     """Record until SIGINT/SIGTERM; returns the exit status (EXIT_STOP_RUN: the disk is full)."""
     with Bus(cfg, run_id, role="recorder", process_id=process_id, announce=False,
              loopback=False) as bus:
+        # the handler is in place before the segment file exists: a stop that comes while it is
+        # being opened still finishes and indexes it
+        stopping = threading.Event()
+        recorder = None
+
+        def on_signal(*_) -> None:
+            stopping.set()
+            if recorder is not None:
+                recorder.stop()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, on_signal)
         try:
             recorder = Recorder(bus, out, run_config=run_config, flush_interval_s=flush_interval_s,
                                 reserve_bytes=reserve_bytes)
         except DiskFull as exc:
             return _stop_run(bus, f"disk full: {exc}")
+        if stopping.is_set():
+            recorder.stop()
         if resumed_from:
             recorder.writer.metadata("pbrl.resumed_from", {k: str(v) for k, v in resumed_from.items()})
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: recorder.stop())
         print(f"recording run {run_id} to {recorder.writer.path} (segment {recorder.segment})",
               flush=True)
         recorder.run()

@@ -274,3 +274,20 @@ def test_full_disk_finishes_the_log_reports_and_stops_the_run(procs, router, run
         assert len(seqs["pub-0"]) > 300 and seqs["pub-0"] == list(range(len(seqs["pub-0"])))
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_a_stop_as_the_log_is_created_still_finishes_it(procs, router, run_id, tmp_path):
+    """SIGINT the moment the segment file appears (before the recorder says it is recording):
+    the log is finished and indexed, not left for `pbrl log recover`."""
+    for attempt in range(3):
+        out = tmp_path / f"log{attempt}.mcap"
+        rec = start_recorder(procs, router, run_id, out)
+        deadline = time.monotonic() + 60
+        while not out.exists():
+            assert time.monotonic() < deadline and rec.poll() is None, procs.output(rec)
+            time.sleep(0.001)
+        rec.send_signal(signal.SIGINT)
+        assert procs.wait(rec, 60) == 0, procs.output(rec)
+        with LogReader(out) as log:   # raises LogError on an unfinished segment
+            assert log.summary() is not None
+        assert not (tmp_path / f"log{attempt}.mcap.unfinished").exists()
