@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from deploy.roles import DEFAULT_STOP_ORDER, ROLES
-from pbrl.process import EXIT_STOP_RUN
+from pbrl.process import EXIT_STOP_RUN, supervised_env
 
 log = logging.getLogger("supervisor")
 
@@ -150,7 +150,8 @@ class Supervisor:
         out.flush()
         child.proc = subprocess.Popen(
             child.command(self.run), stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", **child.env})
+            start_new_session=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **supervised_env(), **child.env})
         out.close()
         child.started_at = time.monotonic()
         child.seen_alive = not child.announces

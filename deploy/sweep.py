@@ -91,6 +91,7 @@ import yaml
 
 from pbrl import stats
 from pbrl.config import ConfigError, load_yaml, merge
+from pbrl.process import supervised_env
 
 SWEEPS_DIR = Path("runs") / "sweeps"
 PLAN_FILE = "sweep-plan.yaml"          # in the sweep folder: the settings and runs
@@ -715,7 +716,7 @@ class SweepRunner:
         # each run one SIGINT (a second one would cut short its supervisor's orderly stop)
         proc = subprocess.Popen(launch.argv, stdout=out, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                env={**os.environ, "PYTHONUNBUFFERED": "1", **supervised_env()})
         out.close()
         print(f"  {planned.run}: started ({planned.setting.name}, seed {planned.seed}); "
               f"output in {run_dir / RUN_OUTPUT_FILE}", flush=True)

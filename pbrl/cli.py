@@ -79,6 +79,9 @@ def command_of(args: list[str]) -> tuple[str, list[str]] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from pbrl.process import exit_with_supervisor
+
+    exit_with_supervisor()
     argv = sys.argv[1:] if argv is None else argv
     verbose = bool(argv) and argv[0] in ("-v", "--verbose")
     logging.basicConfig(

@@ -23,6 +23,34 @@ from pbrl.config import add_bus_arguments, from_dict, load_yaml, merge, parse_ov
 
 C = TypeVar("C")
 
+SUPERVISOR_PID_ENV = "PBRL_SUPERVISOR_PID"
+
+
+def supervised_env() -> dict[str, str]:
+    """The environment entry a supervisor gives the processes it starts: they end with it."""
+    import os
+
+    return {SUPERVISOR_PID_ENV: str(os.getpid())}
+
+
+def exit_with_supervisor() -> None:
+    """A process started by a pbrl supervisor (``pbrl local``, ``pbrl launch``, ``pbrl sweep``)
+    gets SIGTERM, its orderly stop, when the supervisor dies, even by SIGKILL: children run in
+    sessions of their own (so a Ctrl-C reaches only the supervisor) and would otherwise outlive
+    it. Linux only (prctl PR_SET_PDEATHSIG); elsewhere a no-op."""
+    import ctypes
+    import os
+    import sys
+
+    parent = os.environ.pop(SUPERVISOR_PID_ENV, None)
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM))
+    if os.getppid() != int(parent):   # the supervisor died before the prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 # A role that exits with this status hit a failure that a restart cannot cure (the disk is full,
 # its state needs a repair): the supervisor does not restart it and stops the run with its reason.
 EXIT_STOP_RUN = 3

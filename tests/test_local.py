@@ -171,3 +171,24 @@ def test_local_refuses_bad_settings_by_name(procs, tmp_path):
     assert procs.wait(p, 60) == 2
     assert "needs labels" in procs.output(p)
     assert not runs.exists(), "nothing is created for a refused config"
+
+
+def test_a_killed_supervisor_takes_its_roles_with_it_and_the_log_is_finished(procs, tmp_path):
+    """SIGKILL of `pbrl local` itself: its roles (in sessions of their own, out of reach of a
+    terminal's Ctrl-C) get SIGTERM from the kernel and stop; the recorder finishes the log."""
+    run = "orphans"
+    p = local(procs, tmp_path, run, "--reward", "env", "--steps", "100000")
+    roles = ["actor-0", "learner", "recorder"]
+    pids = {r: wait_for(lambda r=r: child_pid(run, r), 60, f"{r} to start") for r in roles}
+    wait_for(lambda: (tmp_path / "runs" / run / "log.mcap").exists(), 60, "the log")
+    p.kill()
+    p.wait(10)
+    def running(pid: int) -> bool:
+        try:
+            return b"zombie" not in Path(f"/proc/{pid}/status").read_bytes().lower()
+        except OSError:
+            return False
+
+    wait_for(lambda: not any(running(pid) for pid in pids.values()), 60, "the roles to stop")
+    with LogReader(tmp_path / "runs" / run / "log.mcap") as log:   # finished and indexed
+        assert log.summary() is not None
