@@ -12,7 +12,9 @@ cartpole: the file runs every acquisition function with budgets of 10 and 20 lab
 early, the agent training on after them. A seed needs <= 10 labels when its 10-label run solves
 CartPole-v1 (an evaluation of 10 episodes with mean return >= 475), <= 20 when its 20-label run
 does, more than 20 otherwise (counted as 21 for the median, printed as ">20"). Prints, per
-function, the median over seeds and each seed's count. The goal: a median of <= 20 (the thesis
+function, the median over seeds and each seed's count, and how often the zero-label control
+(an untrained reward model: CartPole's termination rewards any reward positive while upright)
+solves. The goal: a median of <= 20 (the thesis
 needed about 30 with random acquisition).
 
 lava: labels at the first evaluation with return > 0.95 (the thesis's solved; never: infinite)
@@ -45,6 +47,7 @@ from pbrl import schema as S  # noqa: E402
 from pbrl import stats  # noqa: E402
 from pbrl.logfile import LogReader  # noqa: E402
 
+CONTROL = "zero-label"   # the sweeps' setting with an untrained reward model and no labels
 EXPERIMENTS = {"cartpole": ("thesis_cartpole", 475.0), "lava": ("thesis_lava_gridworld", 0.95)}
 
 
@@ -79,7 +82,11 @@ def cartpole(out: Path, threshold: float) -> None:
     # setting names are "acquisition=X,budget=N" (pbrl sweep names grid settings by their values)
     needed: dict[str, dict[int, int]] = defaultdict(dict)
     budgets_run: dict[tuple[str, int], set[int]] = defaultdict(set)
+    control = []
     for setting, seed, _, curve in finished_runs(out):
+        if setting == CONTROL:
+            control.append(solved(curve, threshold))
+            continue
         parts = dict(part.split("=", 1) for part in setting.split(","))
         acquisition, budget = parts["acquisition"], int(parts["budget"])
         budgets_run[(acquisition, seed)].add(budget)
@@ -98,6 +105,9 @@ def cartpole(out: Path, threshold: float) -> None:
         print(f"{acquisition:>16}  {shown:>7}  {sum(c <= 10 for c in counts):>11}  "
               f"{sum(c <= 20 for c in counts):>5}  "
               + " ".join(f"s{s}:{'>20' if c > 20 else c}" for s, c in zip(seeds, counts)))
+    if control:
+        print(f"{CONTROL:>16}  the zero-label control (untrained reward model) solved in "
+              f"{sum(control)} of {len(control)} seeds")
 
 
 def informative_labels(run_dir: Path) -> int:
@@ -128,7 +138,7 @@ def lava(out: Path, threshold: float) -> None:
         base = by_setting["uniform"]["informative"]
         print("\ninformative labels, active minus uniform: difference of means [95% bootstrap CI]")
         for setting, values in sorted(by_setting.items()):
-            if setting == "uniform":
+            if setting in ("uniform", CONTROL):
                 continue
             low, high = stats.bootstrap_difference_ci(values["informative"], base)
             verdict = "more" if low > 0 else "fewer" if high < 0 else "not distinguishable"

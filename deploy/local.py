@@ -67,6 +67,11 @@ class LocalConfig(Supervision):
 
     def __post_init__(self):
         self.env = envs.key(self.env)
+        if not envs.registered(self.env):
+            raise ConfigError(f"local.env {self.env!r} is not an env pbrl can build: a registered "
+                              "gymnasium id, dmc:DOMAIN-TASK (e.g. dmc:walker-walk), "
+                              "metaworld:TASK-v3 (e.g. metaworld:button-press-v3); pbrl/envs.py "
+                              "lists what else")
         if self.method not in METHODS:
             raise ConfigError(f"local.method {self.method!r} is not one of {', '.join(METHODS)}")
         preset = METHODS[self.method](self.steps, 0)["learner"]

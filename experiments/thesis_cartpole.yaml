@@ -36,4 +36,9 @@ base:
 grid:
   reward_service.acquisition: [uniform, bald, entropy, variation_ratio, disagreement]
   local.budget: [10, 20]
+settings:
+  # the zero-label control: a fixed untrained reward model. CartPole's episodes end when the pole
+  # falls, so any reward that is positive where the pole is up teaches balancing: what a
+  # preference run shows is what it gets beyond this
+  zero-label: {local.reward: untrained}
 seeds: 5

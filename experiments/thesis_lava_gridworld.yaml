@@ -31,4 +31,8 @@ settings:
   variation_ratio: {reward_service.acquisition: variation_ratio}
   bald-size10: {reward_service.acquisition: bald, reward_service.acquisition_size: 10,
                 reward_service.round_every_steps: 2560, reward_service.budget_per_round: 10}
+  # the zero-label control: a fixed untrained reward model. The goal and the lava both end an
+  # episode, so a reward that is negative everywhere sends the agent to the nearer of the two:
+  # a run can "solve" without learning what the goal is
+  zero-label: {local.reward: untrained}
 seeds: 5

@@ -16,10 +16,11 @@ import pytest
 from tensordict import TensorDict
 
 from actors.actor import _EnvTrack, mujoco_state
-from deploy.local import build_parser, env_from_flags
+from deploy.local import LocalConfig, build_parser, env_from_flags
 from learner.learner import evaluate
 from conftest import REPO
 from pbrl import envs
+from pbrl.config import ConfigError
 from pbrl import schema as S
 from pbrl import validate as V
 from pbrl.logfile import LogReader
@@ -180,6 +181,9 @@ def test_specs_from_flags_and_files_and_their_errors():
             envs.key(bad)
     with pytest.raises(envs.EnvSpecError, match="not a DeepMind Control"):
         envs.make("dmc:walker-fly")
+    for unbuildable in ("dmc:walker-fly", "metaworld:fly-v3", "NoSuchEnv-v0"):
+        with pytest.raises(ConfigError, match="not an env pbrl can build"):
+            LocalConfig(env=unbuildable)   # refused before a run folder or process exists
     for wire in ("os:system", '{"id":"Hopper-v5"}', "dmc:walker-fly", '{"wrappers":["TimeLimit"],"id":"Hopper-v5"}'):
         with pytest.raises(V.Refused):   # only canonical keys of buildable envs pass
             V.check_env_id(wire, "queries/next")
