@@ -8,14 +8,12 @@ acquisition function, and whether active selection beats uniform.
 without it the script reads what the sweep folder (default runs/sweeps/<name>) holds.
 ``--quick`` runs 2 seeds instead of the file's.
 
-cartpole: the file runs every acquisition function with budgets of 10 and 20 labels, all asked
-early, the agent training on after them. A seed needs <= 10 labels when its 10-label run solves
-CartPole-v1 (an evaluation of 10 episodes with mean return >= 475), <= 20 when its 20-label run
-does, more than 20 otherwise (counted as 21 for the median, printed as ">20"). Prints, per
-function, the median over seeds and each seed's count, and how often the zero-label control
-(an untrained reward model: CartPole's termination rewards any reward positive while upright)
-solves. The goal: a median of <= 20 (the thesis
-needed about 30 with random acquisition).
+cartpole: labels arrive one per 512 env steps while PPO trains; a run's labels to solve are the
+labels the reward service held at its first evaluation (10 episodes) with mean return >= 475.
+Prints, per acquisition function and for the zero-label control (an untrained reward model:
+CartPole's termination rewards any reward positive while upright), how many seeds solved, the
+median over seeds (never solved counts as infinite) and each seed's count. The goal: a median
+of <= 20 (the thesis needed about 30 with random acquisition).
 
 lava: labels at the first evaluation with return > 0.95 (the thesis's solved; never: infinite)
 and, because short runs may never solve, the labels that were informative: answers other than
@@ -74,40 +72,28 @@ def finished_runs(out: Path):
             yield entry["setting"], int(entry["seed"]), run_dir, read_run(run_dir)
 
 
-def solved(curve, threshold: float, strictly: bool = False) -> bool:
-    return any(r > threshold if strictly else r >= threshold for r in curve.returns)
+def labels_to_solve(curve, threshold: float, strictly: bool = False) -> float:
+    """Labels held at the first evaluation that solves (inf: none does)."""
+    return next((labels for r, labels in zip(curve.returns, curve.labels)
+                 if (r > threshold if strictly else r >= threshold)), math.inf)
 
 
 def cartpole(out: Path, threshold: float) -> None:
-    # setting names are "acquisition=X,budget=N" (pbrl sweep names grid settings by their values)
-    needed: dict[str, dict[int, int]] = defaultdict(dict)
-    budgets_run: dict[tuple[str, int], set[int]] = defaultdict(set)
-    control = []
+    by_setting: dict[str, dict[int, float]] = defaultdict(dict)
+    budget = 0
     for setting, seed, _, curve in finished_runs(out):
-        if setting == CONTROL:
-            control.append(solved(curve, threshold))
-            continue
-        parts = dict(part.split("=", 1) for part in setting.split(","))
-        acquisition, budget = parts["acquisition"], int(parts["budget"])
-        budgets_run[(acquisition, seed)].add(budget)
-        if solved(curve, threshold):
-            needed[acquisition][seed] = min(needed[acquisition].get(seed, budget), budget)
-    print(f"\nlabels needed to solve CartPole-v1 (eval mean return >= {threshold:g}), per seed: "
-          "the smallest budget whose run solved")
-    print(f"{'acquisition':>16}  {'median':>7}  {'solved <=10':>11}  {'<=20':>5}  per seed")
-    for acquisition in sorted({a for a, _ in budgets_run}):
-        seeds = sorted(s for a, s in budgets_run if a == acquisition and budgets_run[(a, s)] >= {10, 20})
-        if not seeds:
-            continue
-        counts = [needed[acquisition].get(s, 21) for s in seeds]
-        median = float(stats.np.median(counts))
-        shown = ">20" if median > 20 else f"{median:g}"
-        print(f"{acquisition:>16}  {shown:>7}  {sum(c <= 10 for c in counts):>11}  "
-              f"{sum(c <= 20 for c in counts):>5}  "
-              + " ".join(f"s{s}:{'>20' if c > 20 else c}" for s, c in zip(seeds, counts)))
-    if control:
-        print(f"{CONTROL:>16}  the zero-label control (untrained reward model) solved in "
-              f"{sum(control)} of {len(control)} seeds")
+        by_setting[setting][seed] = labels_to_solve(curve, threshold)
+        budget = max([budget, *curve.labels])
+    print(f"\nlabels to solve CartPole-v1 (the labels held at the first evaluation with mean "
+          f"return >= {threshold:g}; never: >{budget})")
+    print(f"{'setting':>16}  {'seeds':>5}  {'solved':>6}  {'median':>7}  per seed")
+    for setting, per_seed in sorted(by_setting.items()):
+        values = [per_seed[s] for s in sorted(per_seed)]
+        median = float(stats.np.median(values))
+        shown = f">{budget}" if math.isinf(median) else f"{median:g}"
+        print(f"{setting.replace('acquisition=', ''):>16}  {len(values):>5}  {sum(math.isfinite(v) for v in values):>6}  "
+              f"{shown:>7}  " + " ".join(f"s{s}:{'never' if math.isinf(v) else int(v)}"
+                                         for s, v in sorted(per_seed.items())))
 
 
 def informative_labels(run_dir: Path) -> int:
@@ -119,7 +105,7 @@ def informative_labels(run_dir: Path) -> int:
 def lava(out: Path, threshold: float) -> None:
     by_setting: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for setting, seed, run_dir, curve in finished_runs(out):
-        reached = next((labels for r, labels in zip(curve.returns, curve.labels) if r > threshold), math.inf)
+        reached = labels_to_solve(curve, threshold, strictly=True)
         by_setting[setting]["labels_to_solve"].append(reached)
         by_setting[setting]["informative"].append(informative_labels(run_dir))
         by_setting[setting]["final"].append(curve.final_return)
