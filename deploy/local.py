@@ -145,11 +145,24 @@ def resolve(file_values: dict, overrides: dict, flags: dict) -> tuple[LocalConfi
     learner = sections["learner"]
     if learner["reward"] == "model" and not local.budget:
         raise ConfigError("a run on the learned reward needs labels: set --budget above 0, or --reward env")
+    if learner["algo"] == "sac" and _discrete_actions(learner["env"]):
+        raise ConfigError(f"SAC needs continuous actions; {learner['env']} has discrete ones: use "
+                          "--method prefppo (PPO), or --algo ppo")
     for section in ("actor", "reward_service"):
         if sections[section]["env"] not in (learner["env"], ""):
             raise ConfigError(f"learner.env {learner['env']!r} and {section}.env "
                               f"{sections[section]['env']!r} differ")
     return local, sections
+
+
+def _discrete_actions(env_key: str) -> bool:
+    import gymnasium as gym
+
+    env = envs.make(env_key)
+    try:
+        return isinstance(env.action_space, gym.spaces.Discrete)
+    finally:
+        env.close()
 
 
 def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,

@@ -16,7 +16,7 @@ import pytest
 from tensordict import TensorDict
 
 from actors.actor import _EnvTrack, mujoco_state
-from deploy.local import LocalConfig, build_parser, env_from_flags
+from deploy.local import LocalConfig, build_parser, env_from_flags, resolve
 from learner.learner import evaluate
 from conftest import REPO
 from pbrl import envs
@@ -184,6 +184,8 @@ def test_specs_from_flags_and_files_and_their_errors():
     for unbuildable in ("dmc:walker-fly", "metaworld:fly-v3", "NoSuchEnv-v0"):
         with pytest.raises(ConfigError, match="not an env pbrl can build"):
             LocalConfig(env=unbuildable)   # refused before a run folder or process exists
+    with pytest.raises(ConfigError, match="SAC needs continuous actions.*prefppo"):
+        resolve({}, {}, {"env": "MiniGrid-LavaGapS5-v0", "method": "pebble", "run": "r", "runs_dir": "/tmp/x"})
     for wire in ("os:system", '{"id":"Hopper-v5"}', "dmc:walker-fly", '{"wrappers":["TimeLimit"],"id":"Hopper-v5"}'):
         with pytest.raises(V.Refused):   # only canonical keys of buildable envs pass
             V.check_env_id(wire, "queries/next")
