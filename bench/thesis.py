@@ -9,7 +9,8 @@ without it the script reads what the sweep folder (default runs/sweeps/<name>) h
 ``--quick`` runs 2 seeds instead of the file's.
 
 cartpole: labels arrive one per 512 env steps while PPO trains; a run's labels to solve are the
-labels the reward service held at its first evaluation (10 episodes) with mean return >= 475.
+labels the reward service held at its first evaluation (10 episodes) with mean return >= 475
+after training began (the initial policy's evaluation does not count).
 Prints, per acquisition function and for the zero-label control (an untrained reward model:
 CartPole's termination rewards any reward positive while upright), how many seeds solved, the
 median over seeds (never solved counts as infinite) and each seed's count. The goal: a median
@@ -73,9 +74,11 @@ def finished_runs(out: Path):
 
 
 def labels_to_solve(curve, threshold: float, strictly: bool = False) -> float:
-    """Labels held at the first evaluation that solves (inf: none does)."""
-    return next((labels for r, labels in zip(curve.returns, curve.labels)
-                 if (r > threshold if strictly else r >= threshold)), math.inf)
+    """Labels held at the first evaluation after training began that solves (inf: none does).
+    The evaluation of the initial policy does not count: a randomly initialised deterministic
+    policy sometimes balances CartPole for 500 steps (seed 4 of the thesis_cartpole sweep)."""
+    return next((labels for steps, r, labels in zip(curve.steps, curve.returns, curve.labels)
+                 if steps > 0 and (r > threshold if strictly else r >= threshold)), math.inf)
 
 
 def cartpole(out: Path, threshold: float) -> None:
