@@ -3,6 +3,7 @@ acquisition function, and whether active selection beats uniform.
 
     python bench/thesis.py cartpole [--run] [--quick] [--out DIR]    # experiments/thesis_cartpole.yaml
     python bench/thesis.py lava [--run] [--quick] [--out DIR]        # experiments/thesis_lava_gridworld.yaml
+    python bench/thesis.py repeated [--run] [--quick] [--out DIR]    # experiments/repeated_cartpole.yaml
 
 ``--run`` first runs (or resumes) the sweep with ``pbrl sweep`` (a finished run is not rerun);
 without it the script reads what the sweep folder (default runs/sweeps/<name>) holds.
@@ -22,6 +23,10 @@ and, because short runs may never solve, the labels that were informative: answe
 it. Prints per setting the mean with a 95% bootstrap interval over seeds, and each active
 function against uniform: the difference of means with its 95% bootstrap interval (an interval
 that excludes 0 is a measured difference).
+
+repeated: Repeated CartPole, 50 copies of one pair among the 50 candidates of every acquisition:
+how often each function asked the pair again after its first label (the reward service's
+repeat_pair/* metrics), with a 95% bootstrap interval, and BALD against uniform.
 """
 
 from __future__ import annotations
@@ -47,7 +52,8 @@ from pbrl import stats  # noqa: E402
 from pbrl.logfile import LogReader  # noqa: E402
 
 CONTROL = "zero-label"   # the sweeps' setting with an untrained reward model and no labels
-EXPERIMENTS = {"cartpole": ("thesis_cartpole", 475.0), "lava": ("thesis_lava_gridworld", 0.95)}
+EXPERIMENTS = {"cartpole": ("thesis_cartpole", 475.0), "lava": ("thesis_lava_gridworld", 0.95),
+               "repeated": ("repeated_cartpole", 475.0)}
 
 
 def run_sweep(name: str, out: Path, quick: bool) -> None:
@@ -135,6 +141,40 @@ def lava(out: Path, threshold: float) -> None:
                   f"[{low:+.1f}, {high:+.1f}]  {verdict}")
 
 
+def repeat_pair_counts(run_dir: Path) -> dict[str, float]:
+    """The reward service's last repeat_pair/* metrics: how often it asked the duplicated pair."""
+    last: dict[str, float] = {}
+    with LogReader(run_dir) as log:
+        for m in log.messages(["metrics/reward-service"]):
+            if m.msg is not None and "repeat_pair/asked" in m.msg.values:
+                last = {k: v for k, v in m.msg.values.items() if k.startswith("repeat_pair/")}
+    return last
+
+
+def repeated(out: Path, threshold: float) -> None:
+    by_setting: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for setting, _, run_dir, curve in finished_runs(out):
+        counts = repeat_pair_counts(run_dir)
+        values = by_setting[setting.replace("acquisition=", "")]
+        values["asked_again"].append(counts.get("repeat_pair/asked_again", math.nan))
+        values["fraction"].append(counts.get("repeat_pair/fraction", math.nan))
+        values["final"].append(curve.final_return)
+        values["to_solve"].append(labels_to_solve(curve, threshold))
+    print("\nRepeated CartPole: the duplicated pair asked again after its first label (of 40 "
+          "queries), over seeds")
+    print(f"{'setting':>10}  {'seeds':>5}  {'asked again: mean [95% CI]':>28}  {'share of queries':>16}  "
+          f"{'final return':>12}  solved")
+    for setting, values in sorted(by_setting.items()):
+        low, high = stats.bootstrap_ci(values["asked_again"])
+        print(f"{setting:>10}  {len(values['final']):>5}  {stats.mean(values['asked_again']):>14.1f} "
+              f"[{low:.1f}, {high:.1f}]  {stats.mean(values['fraction']):>16.2f}  "
+              f"{stats.mean(values['final']):>12.1f}  {sum(math.isfinite(v) for v in values['to_solve'])}")
+    if {"uniform", "bald"} <= set(by_setting):
+        low, high = stats.bootstrap_difference_ci(by_setting["bald"]["asked_again"],
+                                                  by_setting["uniform"]["asked_again"])
+        print(f"bald minus uniform, asked again: [{low:+.1f}, {high:+.1f}] (95% bootstrap CI)")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiment", choices=sorted(EXPERIMENTS))
@@ -147,7 +187,7 @@ def main() -> int:
     print(machine())
     if args.run:
         run_sweep(name, out, args.quick)
-    (cartpole if args.experiment == "cartpole" else lava)(out, threshold)
+    {"cartpole": cartpole, "lava": lava, "repeated": repeated}[args.experiment](out, threshold)
     return 0
 
 
