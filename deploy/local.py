@@ -222,28 +222,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def env_from_flags(args: argparse.Namespace, file_values: dict) -> str | dict | None:
+def env_from_flags(args: argparse.Namespace, file_values: dict) -> str | None:
     """--env, --env-kwargs and --env-wrapper as an env spec (None: the file's or the default)."""
     if args.env is None and args.env_kwargs is None and not args.env_wrapper:
         return None
-    spec: dict = {"id": args.env or (file_values.get("local") or {}).get("env") or LocalConfig.env}
-    if isinstance(spec["id"], dict):
-        spec = dict(spec["id"])
+    env_id, kwargs, wrappers = envs.parse(args.env or (file_values.get("local") or {}).get("env")
+                                          or LocalConfig.env)
     if args.env_kwargs is not None:
         try:
-            spec["kwargs"] = json.loads(args.env_kwargs)
+            kwargs = json.loads(args.env_kwargs)
         except json.JSONDecodeError as exc:
             raise ConfigError(f"--env-kwargs is not valid JSON ({exc}): write e.g. "
                               "'{\"forward_reward_weight\": 2.0}'") from None
-    wrappers = []
     for item in args.env_wrapper:
         try:
             wrappers.append(json.loads(item) if item.lstrip().startswith("{") else item)
         except json.JSONDecodeError as exc:
             raise ConfigError(f"--env-wrapper {item!r} is not valid JSON ({exc})") from None
-    if wrappers:
-        spec["wrappers"] = [*spec.get("wrappers", []), *wrappers]
-    return envs.key(spec)
+    return envs.key({"id": env_id, "kwargs": kwargs, "wrappers": wrappers})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -222,8 +222,6 @@ class ClipRenderer:
         space = env.action_space
         if isinstance(space, gym.spaces.Discrete):
             return int(np.rint(np.asarray(action).reshape(-1)[0]))
-        if isinstance(space, gym.spaces.MultiDiscrete):
-            return np.rint(action).astype(space.dtype).reshape(space.shape)
         # the actor steps its env with the action clipped to the space, and records it unclipped
         return np.clip(np.asarray(action, space.dtype).reshape(space.shape), space.low, space.high)
 

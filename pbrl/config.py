@@ -24,7 +24,9 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
 
 
-ENV_SPEC = {"env_spec": True}   # dataclass field metadata: the value is an env spec
+# dataclass field metadata: the value is an env spec, an id or a mapping (pbrl.envs), which
+# from_dict passes on as it is and the config's __post_init__ turns into its key
+ENV_SPEC = {"env_spec": True}
 
 
 class ConfigError(ValueError):
@@ -112,8 +114,8 @@ def bus_config_from_args(
 
 def from_dict(cls, values: dict[str, Any] | None, where: str):
     """Build a config dataclass from a mapping, refusing unknown keys and bad types; a field whose
-    default is itself a dataclass is read from a nested mapping, a field marked ``ENV_SPEC`` from
-    an env spec (an id or a mapping: pbrl.envs).
+    default is itself a dataclass is read from a nested mapping, a field marked ``ENV_SPEC`` is an
+    env spec (an id or a mapping: pbrl.envs) that the config itself checks.
 
     ``where`` names the section in errors, e.g. "learner.sac"."""
     values = dict(values or {})
@@ -127,10 +129,8 @@ def from_dict(cls, values: dict[str, Any] | None, where: str):
     for name, value in values.items():
         default = getattr(defaults, name)
         if known[name].metadata.get("env_spec"):
-            from pbrl import envs
-
-            values[name] = envs.key(value) if value else value   # an id or an env: mapping
-        elif is_dataclass(default):
+            continue
+        if is_dataclass(default):
             if not isinstance(value, dict):
                 raise ConfigError(f"{where}.{name} must be a mapping of keys, not {value!r}")
             values[name] = from_dict(type(default), value, f"{where}.{name}")

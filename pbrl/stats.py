@@ -48,16 +48,24 @@ def bootstrap_ci(values, statistic: Callable = mean, resamples: int = DEFAULT_RE
     x = np.asarray(values, dtype=float)
     if x.ndim != 1 or x.size == 0:
         raise ValueError(f"bootstrap_ci takes a non-empty 1-d array of values, not shape {x.shape}")
+    _check(resamples, confidence)
+    rng = np.random.default_rng(seed)
+    draws = x[rng.integers(0, x.size, size=(resamples, x.size))]
+    return _percentiles(np.asarray(statistic(draws), dtype=float), confidence)
+
+
+def _check(resamples: int, confidence: float) -> None:
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be between 0 and 1, not {confidence}")
     if resamples < 1:
         raise ValueError(f"resamples must be at least 1, not {resamples}")
-    rng = np.random.default_rng(seed)
-    draws = x[rng.integers(0, x.size, size=(resamples, x.size))]
-    estimates = np.asarray(statistic(draws), dtype=float)
+
+
+def _percentiles(estimates: np.ndarray, confidence: float, axis=None):
+    """The (1 - confidence)/2 and (1 + confidence)/2 percentiles of bootstrap estimates."""
     tail = (1 - confidence) / 2 * 100
-    low, high = np.percentile(estimates, [tail, 100 - tail])
-    return float(low), float(high)
+    low, high = np.percentile(estimates, [tail, 100 - tail], axis=axis)
+    return (float(low), float(high)) if axis is None else (low, high)
 
 
 def bootstrap_band(curves, resamples: int = DEFAULT_RESAMPLES, confidence: float = DEFAULT_CONFIDENCE,
@@ -74,9 +82,7 @@ def bootstrap_band(curves, resamples: int = DEFAULT_RESAMPLES, confidence: float
     counts = np.zeros((resamples, seeds))
     np.add.at(counts, (np.arange(resamples)[:, None], picks), 1)
     means = counts @ y / seeds                      # (resamples, points)
-    tail = (1 - confidence) / 2 * 100
-    low, high = np.percentile(means, [tail, 100 - tail], axis=0)
-    return low, high
+    return _percentiles(means, confidence, axis=0)
 
 
 def bootstrap_difference_ci(a, b, statistic: Callable = mean, resamples: int = DEFAULT_RESAMPLES,
@@ -88,9 +94,8 @@ def bootstrap_difference_ci(a, b, statistic: Callable = mean, resamples: int = D
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.ndim != 1 or y.ndim != 1 or not x.size or not y.size:
         raise ValueError("bootstrap_difference_ci takes two non-empty 1-d arrays of values")
+    _check(resamples, confidence)
     rng = np.random.default_rng(seed)
     diffs = (np.asarray(statistic(x[rng.integers(0, x.size, (resamples, x.size))]), float)
              - np.asarray(statistic(y[rng.integers(0, y.size, (resamples, y.size))]), float))
-    tail = (1 - confidence) / 2 * 100
-    low, high = np.percentile(diffs, [tail, 100 - tail])
-    return float(low), float(high)
+    return _percentiles(diffs, confidence)
