@@ -10,6 +10,7 @@ hosts:
       - {role: recorder, args: [--out, "runs/{run}/log.mcap"]}
       - {role: reward-service, args: [--state-dir, "runs/{run}/state"]}
       - {role: learner}
+      - {role: evaluator}
       - {role: labeler, id: labeler-oracle, args: [--teacher, oracle]}
       - {role: actor, id: actor-0, args: [--seed, "0"]}
       - {role: actor, id: actor-1, args: [--seed, "1"]}

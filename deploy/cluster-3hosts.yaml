@@ -1,5 +1,5 @@
 # pbrl launch deploy/cluster-3hosts.yaml, run from the head node (or any host that reaches it):
-#   head    10.0.0.1  router, recorder, reward service, learner
+#   head    10.0.0.1  router, recorder, reward service, learner, evaluator
 #   worker  10.0.0.2  four actors
 #   laptop  10.0.0.3  a person's labeling page (open http://10.0.0.3:8000/ on the laptop)
 # Every host needs this checkout at `workdir` with pbrl installed in `python`'s environment, and
@@ -18,6 +18,7 @@ hosts:
       - {role: recorder, args: [--out, "runs/{run}/log.mcap"]}
       - {role: reward-service, args: [--state-dir, "runs/{run}/state"]}
       - {role: learner}
+      - {role: evaluator}
   worker:
     ssh: pbrl@10.0.0.2
     workdir: pbrl

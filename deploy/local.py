@@ -175,6 +175,8 @@ def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,
         roles.append({"role": "reward-service",
                       "args": ["--state-dir", str(run_dir / "state" / "reward-service")]})
     roles.append({"role": "learner"})
+    if not sections["learner"]["evaluate_in_loop"]:
+        roles.append({"role": "evaluator"})
     if learned:
         seen: dict[str, int] = {}
         for teacher in local.teachers:

@@ -17,7 +17,7 @@ class Role:
     start_order: int          # lower starts first
     stop_order: int           # lower stops first
     waits_alive: bool = False  # the roles after it start only once it holds its liveliness token
-    final: bool = False       # its exit with status 0 ends the run
+    final: bool = False       # the run ends when every final role has exited with status 0
     section: str = ""         # its section of a run's config; "" = none
     config_class: str = ""    # "module:Class" of that section's dataclass
 
@@ -35,6 +35,9 @@ ROLES = {
                            config_class="reward_service.config:RewardServiceConfig"),
     "learner": Role("learner", start_order=3, stop_order=1, waits_alive=True, final=True,
                     section="learner", config_class="learner.config:LearnerConfig"),
+    # reads the learner's section (learner.config.EvaluatorConfig: env, seed, reward, eval_every_steps,
+    # eval_episodes); exits after the learner's final policy: the run ends when both have finished
+    "evaluator": Role("evaluator", start_order=3, stop_order=1, waits_alive=True, final=True),
     "labeler": Role("labeler", start_order=4, stop_order=0,
                     section="labeler", config_class="labeler.config:LabelerConfig"),
     "actor": Role("actor", start_order=5, stop_order=0,

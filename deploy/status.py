@@ -58,8 +58,10 @@ class RunMonitor:
 
     def take(self, m: S.Metrics) -> None:
         values = dict(m.values)
-        self.latest[m.header.source_id] = (m.role, int(m.step), values)
-        if self.writer is None or m.role not in ("learner", "reward-service"):
+        # merged: a role's report between two evaluations keeps its last evaluation's figures
+        earlier = self.latest.get(m.header.source_id, (None, 0, {}))[2]
+        self.latest[m.header.source_id] = (m.role, int(m.step), {**earlier, **values})
+        if self.writer is None or m.role not in ("learner", "evaluator", "reward-service"):
             return
         wall = m.header.stamp_ns / 1e9
         for name, value in values.items():
@@ -76,9 +78,10 @@ class RunMonitor:
 
     def summary(self) -> dict[str, float]:
         learner, service = self.values("learner"), self.values("reward-service")
-        out = {k: learner[k] for k in ("env_steps", "updates", "updates_per_s", "eval_return",
-                                       "eval_predicted_return", "train_return", "eval_random_return",
-                                       "eval_success") if k in learner}
+        evaluations = self.values("evaluator") or learner  # the learner's own: evaluate_in_loop
+        out = {k: learner[k] for k in ("env_steps", "updates", "updates_per_s", "train_return") if k in learner}
+        out.update({k: evaluations[k] for k in ("eval_return", "eval_predicted_return", "eval_random_return",
+                                                "eval_success") if k in evaluations})
         out.update({k: service[k] for k in ("labels", "budget_total", "heldout_accuracy",
                                             "env_reward_agreement", "model_version") if k in service})
         return out

@@ -8,9 +8,9 @@ backoff until it has used ``max_restarts``; a restarted role rejoins the run und
 incarnation. The count is forgiven once a child has run healthy (alive, and holding its token if
 it announces one) for ``restart_reset_s``, so a role that fails once a day is not stopped for good
 on the fourth day. A child that exits with ``EXIT_STOP_RUN`` is never restarted: it hit a failure a
-restart cannot cure, and the run stops with its reason. A child marked ``final`` (the learner)
-ends the run when it exits 0. A failure that stops the run carries the last lines of the child's
-log.
+restart cannot cure, and the run stops with its reason. The children marked ``final`` (the
+learner, the evaluator) end the run once every one of them has exited 0. A failure that stops the
+run carries the last lines of the child's log.
 
 A child may run on another host: ``prefix`` is the command that runs a command there (``ssh
 user@host``, or ``ip netns exec NS``). The remote process writes its PID to a file, so stopping it
@@ -59,7 +59,7 @@ class Child:
     workdir: str = ""               # remote: directory to run in
     python: str = ""                # remote: the python that has pbrl; "" = this interpreter
     restart: bool = True
-    final: bool = False             # its exit with status 0 ends the run
+    final: bool = False             # the run ends when every final child has exited 0
     env: dict[str, str] = field(default_factory=dict)
     # state
     proc: subprocess.Popen | None = None
@@ -136,7 +136,7 @@ class Supervisor:
         self.max_backoff_s = max_backoff_s
         self.liveliness_timeout_s = liveliness_timeout_s
         self.restart_reset_s = restart_reset_s
-        self.finished = False       # the final child exited 0
+        self.finished = False       # every final child exited 0
         self.failed: str = ""       # why the run cannot go on
         self.events: list[str] = []
         self._last_liveliness = 0.0
@@ -243,8 +243,8 @@ class Supervisor:
                 child.exit_codes.append(code)
                 if child.final and code == 0:
                     child.state = "exited"
-                    self.finished = True
                     self._note(f"{child.name} finished")
+                    self.finished = all(c.state == "exited" for c in self.children if c.final)
                 elif code == 0 and not child.restart:
                     child.state = "exited"
                 else:

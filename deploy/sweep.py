@@ -34,9 +34,10 @@ with its output in ``<run>/stdout.txt``, runs in order of seed (every setting's 
 the settings and runs (``pbrl sweep report`` reads it).
 
 Resuming: the same command again skips every run whose log shows the learner finished (its last
-evaluation at the run's ``learner.total_env_steps``) and starts the others afresh, an unfinished
-run's folder first moved aside to ``<run>.interrupted-N`` (nothing is deleted). A finished run
-whose ``sweep-config.yaml`` differs from what the sweep file now gives is refused: use another
+evaluation, the evaluator's of the learner's final policy, at the run's
+``learner.total_env_steps``) and starts the others afresh, an unfinished run's folder first
+moved aside to ``<run>.interrupted-N`` (nothing is deleted). A finished run whose
+``sweep-config.yaml`` differs from what the sweep file now gives is refused: use another
 ``--out``. Ctrl-C (or SIGTERM) stops the running runs the way Ctrl-C stops ``pbrl local`` (each
 run's roles in order, its log finished), starts no more, and exits with status 130, saying how
 many runs finished and the command that resumes.
@@ -45,15 +46,17 @@ many runs finished and the command that resumes.
 at a time unless --parallel): each run gets a copy of the cluster file (``<run>/cluster.yaml``)
 with the run id, the recorder writing ``<run>/log.mcap`` (so the recorder must run on this host:
 a host without ssh or exec) with the run's resolved config (``<run>/config.yaml``) as the log's
-metadata, and each role given its section of that config as ``--set KEY=VALUE`` arguments (every
-key, so they override the role sections of the cluster file's ``config:``, which the roles still
-read for its bus settings such as TLS), so a remote host needs no file from here. Actors get
-``--seed`` as ``pbrl local`` gives them. The cluster file says which roles run:
-``local.teachers`` and ``local.actors`` do not apply. Runs in parallel would start its router twice
-on one endpoint: with --parallel above 1 the cluster file may not have a router role (start one
-``pbrl router`` for all runs; run ids keep their keys apart).
+metadata, and each role given its section of that config as ``--set KEY=VALUE`` arguments
+(every key, so they override the role sections of the cluster file's ``config:``, which the
+roles still read for its bus settings such as TLS; the evaluator gets the learner section's
+evaluation keys), so a remote host needs no file from here. Actors get ``--seed`` as ``pbrl
+local`` gives them. The cluster file says which roles run (an evaluator among them, or no run
+has the evaluations that finish it): ``local.teachers`` and ``local.actors`` do not apply. Runs
+in parallel would start its router twice on one endpoint: with --parallel above 1 the cluster
+file may not have a router role (start one ``pbrl router`` for all runs; run ids keep their keys
+apart).
 
-``pbrl sweep report DIR`` reads every finished run's log (pbrl.logfile.LogReader): the learner's
+``pbrl sweep report DIR`` reads every finished run's log (pbrl.logfile.LogReader): the evaluator's
 evaluations (``eval_return``: the true return; ``eval_success`` where the env reports success;
 env steps) and the labels the reward service held at each (its acks' ``labels_total`` and its
 metrics' ``labels``). Per setting, over its seeds: the final return, the area under the curve
@@ -372,8 +375,8 @@ class RunCurve:
 
     @property
     def finished(self) -> bool:
-        """The learner took its steps: its last evaluation is at the run's total (the learner
-        evaluates once more when it is done; a learner stopped early does not)."""
+        """The learner took its steps: its last evaluation is at the run's total (the evaluator
+        evaluates the learner's final policy; a learner stopped early publishes none)."""
         return bool(self.steps) and self.steps[-1] >= self.total_env_steps > 0
 
     @property
@@ -413,7 +416,7 @@ def _total_env_steps(config: dict | None, run_dir: Path) -> int:
 
 
 def read_run(run_dir: str | Path) -> RunCurve:
-    """The learner's evaluations in a run's log (all segments), each with the labels the reward
+    """The evaluations in a run's log (all segments; the evaluator's, or the learner's own), each with the labels the reward
     service held when it was logged. Raises pbrl.logfile.LogError for a log that cannot be read
     (missing, or a segment whose recorder was killed)."""
     from pbrl.logfile import LogReader
@@ -432,7 +435,7 @@ def read_run(run_dir: str | Path) -> RunCurve:
             values = m.msg.values
             if m.msg.role == "reward-service" and "labels" in values:
                 labels = max(labels, int(values["labels"]))
-            elif m.msg.role == "learner" and "eval_env_steps" in values and "eval_return" in values:
+            elif m.msg.role in ("evaluator", "learner") and "eval_env_steps" in values and "eval_return" in values:
                 steps = int(values["eval_env_steps"])
                 if steps not in evals:  # every later metrics message repeats the last evaluation
                     success = float(values["eval_success"]) if "eval_success" in values else None
@@ -550,6 +553,11 @@ def cluster_launch(sweep: Sweep, planned: PlannedRun, out_dir: Path, cluster_pat
                 # file's config: (which the roles still read, for its bus settings) are overridden
                 for key, value in _flat_keys(sections[section], role_classes[role]).items():
                     args += ["--set", f"{key}={_set_value(value)}"]
+            elif role == "evaluator":  # it reads its keys from the learner's section
+                from learner.config import EvaluatorConfig
+
+                for f in fields(EvaluatorConfig):
+                    args += ["--set", f"{f.name}={_set_value(sections['learner'][f.name])}"]
             if role == "actor":
                 seed = sections["actor"]["seed"] * 1000 + local.seed * 100 + actors
                 args = _replace_flag(args, "--seed", str(seed))

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, is_dataclass
 
-from pbrl.config import ENV_SPEC, ConfigError
-from pbrl import envs
+from pbrl.config import ENV_SPEC, ConfigError, from_dict
+from pbrl import devices, envs
 
 
 @dataclass
@@ -48,6 +48,7 @@ class SACConfig:
     hybrid_fraction: float = 0.0
     hybrid_recent: int = 0
     hybrid_recent_episodes: int = 10
+    compile: bool = False            # the update step through torch.compile (CUDA graphs on a GPU)
 
     def __post_init__(self):
         for name in ("unsup_steps", "rune_beta0", "rune_decay", "hybrid_recent"):
@@ -107,10 +108,12 @@ class LearnerConfig:
     total_env_steps: int = 0         # stop after consuming this many env steps (0: run until stopped)
     publish_every_updates: int = 100 # SAC: weights go out every this many gradient updates
     eval_every_steps: int = 10_000   # evaluation episodes on the true reward every N env steps
-    eval_episodes: int = 5
+    eval_episodes: int = 5           # (by the evaluator role, which reads them from this section)
+    evaluate_in_loop: bool = False   # evaluate inside the training loop instead (debugging alone)
     window_chunks: int = 8           # chunks of one actor waiting in the learner at most
     metrics_interval_s: float = 2.0
     torch_threads: int = 1
+    device: str = "auto"             # auto (CUDA when torch sees one), cpu, cuda, cuda:N
     save_weights: str = ""           # at the end, write the final PolicyWeights (protobuf) to this file
     resume_from: str = ""            # a run's MCAP log: start from its last weights and transitions
     resume_warmup_updates: int = 1000  # SAC: updates owed at once after resuming (fresh critics)
@@ -119,6 +122,7 @@ class LearnerConfig:
 
     def __post_init__(self):
         self.env = envs.key(self.env)
+        devices.check(self.device, "learner.device")
         algorithms = [f.name for f in fields(self) if is_dataclass(getattr(self, f.name))]
         if self.algo not in algorithms:
             raise ConfigError(f"learner.algo {self.algo!r} must be {' or '.join(algorithms)}")
@@ -126,3 +130,29 @@ class LearnerConfig:
             raise ConfigError(f"learner.reward {self.reward!r} must be {', '.join(REWARDS)}")
         if self.relabel not in ("buffer", "sample"):
             raise ConfigError(f"learner.relabel {self.relabel!r} must be buffer or sample")
+
+
+@dataclass
+class EvaluatorConfig:
+    """The evaluator's keys (learner/evaluator.py), read from the learner's section so that it
+    evaluates what the learner trains, on the schedule the run's config gives."""
+    env: str = field(default="HalfCheetah-v5", metadata=ENV_SPEC)
+    seed: int = 0
+    reward: str = "env"              # model / untrained: also score the episodes with r̂
+    eval_every_steps: int = 10_000   # evaluate once the learner's env steps pass each multiple
+    eval_episodes: int = 5
+    metrics_interval_s: float = 2.0
+    torch_threads: int = 1
+
+    def __post_init__(self):
+        self.env = envs.key(self.env)
+        if self.eval_episodes < 1:
+            raise ConfigError(f"learner.eval_episodes must be at least 1, not {self.eval_episodes}")
+        if self.eval_every_steps < 0:
+            raise ConfigError(f"learner.eval_every_steps must be >= 0, not {self.eval_every_steps}")
+
+    @classmethod
+    def from_learner_section(cls, values: dict) -> "EvaluatorConfig":
+        """From the learner's section (its other keys are the learner's: checked by the learner)."""
+        mine = {f.name for f in fields(cls)}
+        return from_dict(cls, {k: v for k, v in values.items() if k in mine}, "learner")

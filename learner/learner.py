@@ -1,7 +1,8 @@
 """The learner process: consumes trajectory chunks, trains an :class:`Algorithm`, publishes weights.
 
-The process shell (:class:`Learner`) owns the bus, flow control, reward labeling, evaluation,
-metrics and resuming; the algorithm (``ALGORITHMS[cfg.algo]``: learner/sac.py, learner/ppo.py) owns
+The process shell (:class:`Learner`) owns the bus, flow control, reward labeling, metrics and
+resuming (evaluation is the evaluator role's, learner/evaluator.py; ``evaluate_in_loop`` keeps it
+here for single-process debugging); the algorithm (``ALGORITHMS[cfg.algo]``: learner/sac.py, learner/ppo.py) owns
 its training rules: what data it takes when, and when an update is due.
 
 Flow control. Chunks wait in a queue until the algorithm can take them (SAC: while its
@@ -24,10 +25,10 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
 from learner.config import LearnerConfig
+from learner.evaluator import evaluate
 from learner.ppo import PPO
 from learner.rewards import RewardModelSource, UntrainedReward, relabel_buffer, relabel_stale
 from learner.sac import SAC
@@ -36,51 +37,9 @@ from pbrl import envs
 from pbrl import schema as S
 from pbrl import validate as V
 from pbrl.bus import CACHE_MODELS, Bus
-from pbrl.policy_nets import PolicySpec, act, to_message
+from pbrl.policy_nets import PolicySpec, from_message, state_message, to_message
 
 log = logging.getLogger(__name__)
-
-
-def evaluate(policy, env_id: str, episodes: int, seed: int,
-             reward_model=None) -> tuple[float, float | None, float | None]:
-    """Mean return of the deterministic policy over ``episodes`` on the environment's reward,
-    (given a reward model) the mean return that model predicts for the same episodes, and the
-    success rate where the env reports ``info["success"]`` (Meta-World: an episode succeeds if any
-    step does), else None. ``policy`` None: uniformly random actions (the reference every run's
-    return is read against)."""
-    env = envs.make(env_id)
-    env.action_space.seed(seed)
-    returns, predicted, successes = [], [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        done, total, success = False, 0.0, None
-        seen_obs, seen_act = [], []
-        while not done:
-            if policy is None:
-                a = env.action_space.sample()
-            else:
-                with set_exploration_type(ExplorationType.DETERMINISTIC):
-                    action, _ = act(policy, np.asarray(obs, np.float32).reshape(1, -1))
-                a = action[0]
-            seen_obs.append(np.asarray(obs, np.float32))
-            seen_act.append(np.asarray(a, np.float32))
-            if isinstance(env.action_space, gym.spaces.Box):
-                a = np.clip(a, env.action_space.low, env.action_space.high)
-            obs, reward, terminated, truncated, info = env.step(a)
-            total += float(reward)
-            if "success" in info:
-                success = bool(success) or bool(info["success"])
-            done = terminated or truncated
-        returns.append(total)
-        if success is not None:
-            successes.append(success)
-        if reward_model is not None:
-            act_in = None if reward_model.state_only else np.stack(seen_act)
-            with torch.no_grad():
-                predicted.append(float(reward_model.predict(np.stack(seen_obs), act_in)[1].sum()))
-    env.close()
-    return (float(np.mean(returns)), float(np.mean(predicted)) if predicted else None,
-            float(np.mean(successes)) if successes else None)
 
 
 class Algorithm(Protocol):
@@ -100,6 +59,7 @@ class Algorithm(Protocol):
     updates: int                   # progress: gradient updates (SAC), iterations (PPO)
     updates_per_version: int       # updates between two published policy versions
     buffer: ReplayBuffer | None    # stored transitions that a new reward model relabels; None: none
+    device: torch.device           # where the buffer and the update live
 
     @classmethod
     def build(cls, env: gym.Env, cfg: LearnerConfig) -> Algorithm:
@@ -117,9 +77,10 @@ class Algorithm(Protocol):
     def update_due(self) -> bool:
         """Whether the data taken asks for an update now."""
 
-    def update(self, relabel: Callable[[TensorDict], TensorDict] | None = None) -> dict[str, float]:
+    def update(self, relabel: Callable[[TensorDict], TensorDict] | None = None) -> dict[str, float | torch.Tensor]:
         """One update; ``relabel(batch)`` brings stale rewards of the transitions trained on up to
-        date first. Returns the losses to report."""
+        date first. Returns the losses to report (0-dim tensors may stay on the device: the shell
+        reads them only when it reports)."""
 
     def reward_model_taken(self) -> None:
         """A new reward model labels the data from now on (the buffer, if any, is relabeled)."""
@@ -132,6 +93,39 @@ class Algorithm(Protocol):
 ALGORITHMS: dict[str, type[Algorithm]] = {"sac": SAC, "ppo": PPO}
 
 
+class HostWeights:
+    """The policy's weights copied into host memory without waiting for the device: ``start``
+    queues the copies (into pinned buffers, non-blocking, behind the updates already queued) and
+    an event; ``take`` gives the message once they have landed. On the CPU the copy is immediate."""
+
+    def __init__(self, policy: torch.nn.Module):
+        self.policy = policy
+        self.cuda = next(policy.parameters()).device.type == "cuda"
+        self._host: dict[str, torch.Tensor] | None = None
+        self._event = None
+        self._fields: dict | None = None
+
+    def busy(self) -> bool:
+        return self._fields is not None
+
+    def start(self, version: int, **fields) -> None:
+        state = self.policy.state_dict()
+        if self._host is None:
+            self._host = {k: torch.empty(v.shape, dtype=v.dtype, pin_memory=self.cuda) for k, v in state.items()}
+        for k, v in state.items():
+            self._host[k].copy_(v.detach(), non_blocking=self.cuda)
+        if self.cuda:
+            self._event = torch.cuda.Event()
+            self._event.record()
+        self._fields = {"version": version, **fields}
+
+    def take(self, spec: PolicySpec) -> S.PolicyWeights | None:
+        if self._fields is None or (self._event is not None and not self._event.query()):
+            return None
+        fields, self._fields, self._event = self._fields, None, None
+        return state_message(self._host, spec, **fields)
+
+
 class Learner:
     def __init__(self, bus: Bus, cfg: LearnerConfig):
         self.bus = bus
@@ -142,10 +136,11 @@ class Learner:
         self.env_spec = V.EnvSpec.of_env(probe, cfg.env)
         probe.close()
         self.rewards: RewardModelSource | None = None
+        device = self.algo.device  # the reward model lives beside the buffer
         if cfg.reward == "model":
-            self.rewards = RewardModelSource(bus, self.env_spec)
+            self.rewards = RewardModelSource(bus, self.env_spec, device)
         elif cfg.reward == "untrained":
-            self.rewards = UntrainedReward(self.env_spec, cfg.seed)
+            self.rewards = UntrainedReward(self.env_spec, cfg.seed, device=device)
         if self.rewards is not None and self.rewards.model is not None:
             self.algo.reward_model_taken()
         self.relabeled = 0              # transitions relabeled by newer reward models
@@ -156,7 +151,8 @@ class Learner:
         self.last_seq: dict[tuple[str, int], int] = {}       # per actor: last chunk received
         self.waiting: dict[tuple[str, int], int] = collections.defaultdict(int)  # chunks pending
         self.lags: collections.deque = collections.deque(maxlen=64)
-        self.last_losses: dict[str, float] = {}
+        self.last_losses: dict[str, float | torch.Tensor] = {}
+        self._host_weights = HostWeights(self.algo.policy)
         self.last_eval: float | None = None
         self.last_eval_success: float | None = None
         self.last_eval_predicted: float | None = None
@@ -178,13 +174,28 @@ class Learner:
 
     # -- bus
 
-    def weights_message(self) -> S.PolicyWeights:
+    def weights_message(self, final: bool = False) -> S.PolicyWeights:
         return to_message(self.algo.policy, self.algo.spec, self.version,
-                          learner_step=self.updates, env_steps=self.env_steps)
+                          learner_step=self.updates, env_steps=self.env_steps, final=final)
 
-    def publish_weights(self) -> None:
-        self._weights.put(self.weights_message())
+    def publish_weights(self, final: bool = False) -> None:
+        """Publish the current policy now (waits for the device)."""
+        self._weights.put(self.weights_message(final))
         self._updates_at_publish = self.updates
+
+    def _publish_when_copied(self) -> None:
+        """A new version: its weights go out once their copy to host memory has landed, so the
+        update loop never waits for the device to publish."""
+        if self._host_weights.busy():
+            return  # the previous version is still on its way: this one goes out later
+        self.version += 1
+        self._updates_at_publish = self.updates
+        self._host_weights.start(self.version, learner_step=self.updates, env_steps=self.env_steps)
+
+    def _publish_copied(self) -> None:
+        msg = self._host_weights.take(self.algo.spec)
+        if msg is not None:
+            self._weights.put(msg)
 
     @property
     def updates(self) -> int:
@@ -288,8 +299,7 @@ class Learner:
         self.last_losses = self.algo.update(
             (lambda batch: relabel_stale(batch, self.rewards)) if lazy else None)
         if self.updates - self._updates_at_publish >= self.algo.updates_per_version:
-            self.version += 1
-            self.publish_weights()
+            self._publish_when_copied()
         return True
 
     def metrics(self, updates_per_s: float | None = None, steps_per_s: float | None = None) -> None:
@@ -297,7 +307,7 @@ class Learner:
         m = S.Metrics(role="learner", step=self.env_steps)
         values = {"env_steps": self.env_steps, "updates": self.updates, "policy_version": self.version,
                   "pending_chunks": len(self.pending), "discarded_steps": self.discarded_steps,
-                  **self.last_losses}
+                  **{k: float(v) for k, v in self.last_losses.items()}}
         if updates_per_s is not None:
             values["updates_per_s"] = updates_per_s
             values["env_steps_per_s"] = steps_per_s
@@ -324,11 +334,13 @@ class Learner:
         self._metrics.put(m)
 
     def evaluate_now(self) -> None:
+        """Evaluation inside the training loop (``evaluate_in_loop``), on a CPU copy of the policy."""
         if self.random_return is None:
             self.random_return = evaluate(None, self.cfg.env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed)[0]
         model = self.rewards.model if self.rewards is not None else None
+        policy, _ = from_message(self.weights_message())
         self.last_eval, self.last_eval_predicted, self.last_eval_success = evaluate(
-            self.algo.policy, self.cfg.env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed,
+            policy, self.cfg.env, self.cfg.eval_episodes, seed=10_000 + self.cfg.seed,
             reward_model=model)
         self.last_eval_steps = self.env_steps
         log.info("env steps %d: eval return %.1f%s", self.env_steps, self.last_eval,
@@ -336,7 +348,7 @@ class Learner:
         self.metrics()
 
     def maybe_evaluate(self) -> None:
-        if self.cfg.eval_every_steps and self.env_steps >= self.next_eval:
+        if self.cfg.evaluate_in_loop and self.cfg.eval_every_steps and self.env_steps >= self.next_eval:
             self.next_eval += self.cfg.eval_every_steps
             self.evaluate_now()
 
@@ -387,6 +399,7 @@ class Learner:
             self.publish_credits()
             if not self._train() and not self.pending:
                 self.receive(wait_s=0.01)  # idle: wait for data instead of spinning
+            self._publish_copied()
             self.maybe_evaluate()
             done = bool(self.cfg.total_env_steps) and self.env_steps >= self.cfg.total_env_steps \
                 and not self.algo.update_due()
@@ -396,11 +409,12 @@ class Learner:
                              (self.env_steps - last_steps) / (now - last_t))
                 last_t, last_updates, last_steps = now, self.updates, self.env_steps
         if done:
-            if self.last_eval_steps != self.env_steps:
+            if self.cfg.evaluate_in_loop and self.last_eval_steps != self.env_steps:
                 self.evaluate_now()
-            log.info("finished at %d env steps: eval return %.1f", self.env_steps, self.last_eval)
+            log.info("finished at %d env steps, %d updates", self.env_steps, self.updates)
+        self._publish_copied()
         self.version += 1
-        self.publish_weights()
+        self.publish_weights(final=done)
         self.metrics()
         if self.cfg.save_weights:
             self.save_weights(self.cfg.save_weights)

@@ -36,6 +36,6 @@ def main(argv: list[str]) -> int:
             learner.run(stop)
         except BusClosed:
             pass
-        print(f"learner done: {learner.env_steps} env steps, {learner.updates} updates, "
-              f"eval return {learner.last_eval}", flush=True)
+        print(f"learner done: {learner.env_steps} env steps, {learner.updates} updates"
+              + (f", eval return {learner.last_eval}" if learner.last_eval is not None else ""), flush=True)
     return 0

@@ -73,6 +73,9 @@ class PPO:
 
     updates_per_version = 1  # every iteration's policy goes out: the next rollout must be acted by it
     buffer = None            # no stored transitions: a rollout is labeled as it comes, trained on once
+    # PPO trains on the CPU whatever learner.device says: its 64x64 nets and 2,048-step rollouts
+    # are too small for a GPU to pay for the copies (learner.device moves SAC)
+    device = torch.device("cpu")
 
     def __init__(self, spec: PolicySpec, cfg: PPOConfig, seed: int, total_env_steps: int):
         torch.manual_seed(seed)

@@ -34,10 +34,12 @@ RELABEL_BATCH = 8192
 class RewardModelSource:
     """The newest reward model whose spec fits the run's env. Within one reward-service
     incarnation only a newer version replaces the model; a new incarnation's versions are taken
-    as they come (so one absurd version number cannot shut out every later model)."""
+    as they come (so one absurd version number cannot shut out every later model). The model is
+    kept on ``device`` (the learner's, so that relabeling its buffer stays there)."""
 
-    def __init__(self, bus: Bus, env: V.EnvSpec | None = None):
+    def __init__(self, bus: Bus, env: V.EnvSpec | None = None, device: str | torch.device = "cpu"):
         self.bus = bus
+        self.device = torch.device(device)
         self.model: RewardEnsemble | None = None
         self.incarnation: int | None = None   # of the reward service that sent the model
         self._local_version = 0                # counts every model taken, for relabeling
@@ -59,7 +61,7 @@ class RewardModelSource:
         if self.model is not None and same_service and msg.version <= self.model.version:
             return False
         try:
-            self.model = RewardEnsemble.from_snapshot(msg)
+            self.model = RewardEnsemble.from_snapshot(msg).to(self.device)
         except ValueError as exc:  # the spec passed its check, the tensors do not fit it
             raise V.Refused(self.bus.topics.reward_model, "tensors", str(exc)) from None
         self.incarnation = msg.header.incarnation
@@ -91,10 +93,12 @@ class UntrainedReward(RewardModelSource):
     """The zero-label control's reward: one fixed, untrained ensemble (the reward service's default
     members and sizes, seeded by the run's seed), version 1 from the start; no bus."""
 
-    def __init__(self, env: V.EnvSpec, seed: int, members: int = 3, hidden: tuple = (64, 64)):
+    def __init__(self, env: V.EnvSpec, seed: int, members: int = 3, hidden: tuple = (64, 64),
+                 device: str | torch.device = "cpu"):
         # a discrete action is one input, as the reward service's pool stores it
+        self.device = torch.device(device)
         self.model = RewardEnsemble(env.obs_dim, math.prod(env.act_shape), members, list(hidden),
-                                    generator=torch.Generator().manual_seed(seed))
+                                    generator=torch.Generator().manual_seed(seed)).to(self.device)
         self.incarnation = None
         self._local_version = 1
 
@@ -111,9 +115,10 @@ def label_with(model: RewardEnsemble, td: TensorDict) -> TensorDict:
         _, mean, std = model.predict(part["observation"], None if model.state_only else part["action"])
         means.append(mean)
         stds.append(std)
-    td["next", "reward"] = torch.cat(means).unsqueeze(-1).to(td["next", "reward"].dtype)
+    reward = td["next", "reward"]
+    td["next", "reward"] = torch.cat(means).unsqueeze(-1).to(reward.device, reward.dtype)
     if "reward_std" in td.keys():
-        td["reward_std"] = torch.cat(stds).to(td["reward_std"].dtype)
+        td["reward_std"] = torch.cat(stds).to(td["reward_std"].device, td["reward_std"].dtype)
     return td
 
 

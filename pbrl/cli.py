@@ -18,6 +18,7 @@ COMMANDS = {
     "router": ("pbrl.router:main", "a zenoh router every other process can connect to"),
     "actor": ("actors.main:main", "step environments and publish trajectory chunks"),
     "learner": ("learner.main:main", "train SAC or PPO on the actors' chunks, publish weights"),
+    "evaluator": ("learner.evaluator:main", "evaluate the learner's policies as they are published"),
     "reward-service": ("reward_service.main:main", "ensemble reward model: predictions and queries"),
     "labeler": ("labeler.main:main", "answer preference queries: scripted teachers or a person"),
     "local": ("deploy.local:main", "a whole preference-learning run on this host, one process per role"),

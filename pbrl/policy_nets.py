@@ -177,8 +177,14 @@ def act(policy: ProbabilisticActor, obs: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def to_message(policy: nn.Module, spec: PolicySpec, version: int, **fields) -> S.PolicyWeights:
+    """The policy's weights (on any device) as a PolicyWeights message."""
+    return state_message({k: v.detach().cpu() for k, v in policy.state_dict().items()}, spec, version, **fields)
+
+
+def state_message(state: dict[str, torch.Tensor], spec: PolicySpec, version: int, **fields) -> S.PolicyWeights:
+    """A PolicyWeights message of a state dict already in host memory."""
     msg = S.PolicyWeights(version=version, algo=spec.algo, spec_json=spec.to_json(), **fields)
-    S.pack_named({k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}, msg.tensors)
+    S.pack_named({k: v.numpy() for k, v in state.items()}, msg.tensors)
     return msg
 
 

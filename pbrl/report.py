@@ -1,6 +1,7 @@
 """Plots and a text summary of a run from its log: ``pbrl report FILE [--out DIR]``.
 
-Writes, from the learner's and the reward service's metrics and the labels in the log:
+Writes, from the evaluator's (or, with ``evaluate_in_loop``, the learner's) and the reward
+service's metrics and the labels in the log:
 
 - returns_vs_steps.png    true (and r̂'s) evaluation return against env steps
 - returns_vs_labels.png   the same against labels given
@@ -36,7 +37,7 @@ def collect(path: str) -> dict:
             if m.msg.role == "reward-service":
                 labels_now = int(values.get("labels", labels_now))
                 service.append((labels_now, values))
-            elif m.msg.role == "learner" and "eval_env_steps" in values:
+            elif m.msg.role in ("evaluator", "learner") and "eval_env_steps" in values:
                 steps = int(values["eval_env_steps"])
                 evals.setdefault(steps, {"steps": steps, "true": values["eval_return"],
                                          "predicted": values.get("eval_predicted_return", math.nan),

@@ -24,19 +24,37 @@ def actor(procs, router, run_id, *args, name="actor-0"):
     return procs.pbrl("actor", "--run", run_id, "--id", name, "--connect", router, *args, name=name)
 
 
+def evaluator(procs, router, run_id, *args, name="evaluator"):
+    return procs.pbrl("evaluator", "--run", run_id, "--connect", router, *args, name=name)
+
+
 def eval_returns(text: str) -> list[float]:
     return [float(x) for x in EVAL.findall(text)]
 
 
 @pytest.mark.timeout(600)
 def test_sac_learns_pendulum_on_the_true_reward(procs, router, run_id):
-    lp = learner(procs, router, run_id, "--algo", "sac", "--env", "Pendulum-v1",
-                 "--total-env-steps", "9000", "--set", "sac.learning_starts=1000",
-                 "--set", "sac.hidden=[128,128]", "--set", "sac.batch_size=128",
-                 "--set", "eval_every_steps=3000", "--set", "publish_every_updates=200")
-    actor(procs, router, run_id, "--env", "Pendulum-v1", "--seed-steps", "1000")
-    assert procs.wait(lp, 560) == 0, procs.output(lp)[-3000:]
-    returns = eval_returns(procs.output(lp))
+    with Bus(BusConfig(connect=[router]), run_id, "test", "test") as bus:
+        evaluations = bus.subscribe(bus.topics.key("metrics/evaluator"), S.Metrics, capacity=64)
+        ep = evaluator(procs, router, run_id, "--env", "Pendulum-v1", "--set", "eval_every_steps=3000")
+        time.sleep(2)  # subscribed before the learner's first policy (it would take the cached one)
+        lp = learner(procs, router, run_id, "--algo", "sac", "--env", "Pendulum-v1",
+                     "--total-env-steps", "9000", "--set", "sac.learning_starts=1000",
+                     "--set", "sac.hidden=[128,128]", "--set", "sac.batch_size=128",
+                     "--set", "eval_every_steps=3000", "--set", "publish_every_updates=200")
+        actor(procs, router, run_id, "--env", "Pendulum-v1", "--seed-steps", "1000")
+        assert procs.wait(lp, 560) == 0, procs.output(lp)[-3000:]
+        assert procs.wait(ep, 60) == 0, procs.output(ep)[-3000:]  # it exits after the final policy
+        published = []
+        while (got := evaluations.get(timeout=1.0)) is not None:
+            if "eval_return" in got.msg.values:  # (between evaluations it reports its counts)
+                published.append(dict(got.msg.values))
+    returns = eval_returns(procs.output(ep))
+    assert "eval return" not in procs.output(lp)  # the learner's loop evaluates nothing
+    assert [v["eval_return"] for v in published] == pytest.approx(returns, abs=0.051)
+    steps = [int(v["eval_env_steps"]) for v in published]
+    assert steps[0] == 0 and steps[-1] >= 9000 and len(steps) >= 4, steps  # first, every 3,000, final
+    assert all(v["eval_random_return"] < -900 for v in published)
     assert returns[0] < -900, f"the untrained policy should be poor: {returns}"
     assert returns[-1] > -400, f"SAC did not learn Pendulum: eval returns {returns}"
 
@@ -47,7 +65,8 @@ def test_ppo_improves_on_cartpole(procs, router, run_id):
                  "--total-env-steps", "30000", "--set", "ppo.rollout_steps=1024",
                  "--set", "ppo.minibatch_size=256", "--set", "ppo.epochs=4",
                  "--set", "ppo.lr=0.0025", "--set", "ppo.entropy_coeff=0.01",
-                 "--set", "eval_every_steps=10000", "--set", "window_chunks=8")
+                 "--set", "eval_every_steps=10000", "--set", "window_chunks=8",
+                 "--set", "evaluate_in_loop=true")  # the single-process debugging option
     actor(procs, router, run_id, "--env", "CartPole-v1", "--num-envs", "4")
     assert procs.wait(lp, 360) == 0, procs.output(lp)[-3000:]
     returns = eval_returns(procs.output(lp))

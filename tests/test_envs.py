@@ -17,7 +17,7 @@ from tensordict import TensorDict
 
 from actors.actor import _EnvTrack, mujoco_state
 from deploy.local import LocalConfig, build_parser, env_from_flags, resolve
-from learner.learner import evaluate
+from learner.evaluator import evaluate
 from conftest import REPO
 from pbrl import envs
 from pbrl.config import ConfigError
@@ -220,8 +220,8 @@ def test_minigrid_with_ppo_finishes_and_its_log_re_simulates(tmp_path):
     run = pbrl_local(tmp_path, "minigrid", "--env", "MiniGrid-LavaGapS5-v0", "--method", "prefppo",
                      "--steps", "2048", "--budget", "10", "--set", "learner.ppo.rollout_steps=1024",
                      "--set", "learner.eval_episodes=2")
-    learner = [m.values for m in logged(run, "metrics/learner") if "eval_return" in m.values]
-    assert learner and learner[-1]["env_steps"] >= 2048
+    learner = [m.values for m in logged(run, "metrics/evaluator") if "eval_return" in m.values]
+    assert learner and learner[-1]["eval_env_steps"] >= 2048
     import minigrid  # noqa: F401  (registers MiniGrid's ids)
 
     env = gym.make("MiniGrid-LavaGapS5-v0")   # MiniGrid's own env, flattened here by hand
@@ -241,7 +241,7 @@ def test_metaworld_run_records_success_and_reports_the_eval_success_rate(tmp_pat
     run = pbrl_local(tmp_path, "metaworld", "--env", "metaworld:button-press-v3", "--method", "sac",
                      "--steps", "1000", "--set", "learner.eval_episodes=1",
                      "--set", "learner.sac.learning_starts=500", "--set", "learner.eval_every_steps=1000")
-    evals = [m.values for m in logged(run, "metrics/learner") if "eval_return" in m.values]
+    evals = [m.values for m in logged(run, "metrics/evaluator") if "eval_return" in m.values]
     assert evals and all(0.0 <= v["eval_success"] <= 1.0 for v in evals)
     chunks = logged(run, "traj/*")
     success = np.concatenate([S.unpack(c.success, "success") for c in chunks])

@@ -18,7 +18,7 @@ from pbrl.bus import Bus
 from pbrl.config import BusConfig
 
 ROLES = {"recorder": "recorder", "reward-service": "reward-service", "learner": "learner",
-         "labeler-oracle": "labeler", "actor-0": "actor"}
+         "evaluator": "evaluator", "labeler-oracle": "labeler", "actor-0": "actor"}
 
 
 def alive(pid: int) -> bool:
@@ -89,6 +89,7 @@ def test_bad_messages_on_every_topic_stop_no_role(procs, tmp_path):
         assert any(k.startswith("refused/traj/") for k in refused["learner"]), refused["learner"]
         assert any(k.startswith("refused/reward/model/") for k in refused["learner"]), refused["learner"]
         assert any(k.startswith("refused/policy/weights/") for k in refused["actor-0"]), refused["actor-0"]
+        assert any(k.startswith("refused/policy/weights/") for k in refused["evaluator"]), refused["evaluator"]
         assert any(k.startswith("refused/flow/credits/") for k in refused["actor-0"]), refused["actor-0"]
         service = refused["reward-service"]
         for prefix in ("refused/traj/", "refused/labels/", "refused/reward/predict/"):

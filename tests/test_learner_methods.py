@@ -101,15 +101,16 @@ def test_pretraining_takes_its_steps_then_the_reward_model_relabels_and_the_crit
         torch.testing.assert_close(stored["next", "reward"].squeeze(-1), mean)
         assert stored["reward_version"].eq(1).all() and learner.relabeled == 400
 
-        critic_before = algo.loss.qvalue_network_params.clone()
+        critic_before = [p.detach().clone() for p in algo.critics.params()]
         feed(learner, 50, rng)
         assert not algo.pretraining and algo.critic_resets == 1 and algo.pretrain_updates == 300
         assert learner.last_losses["unsup/active"] == 0.0
         # 50 updates at lr 3e-4 move weights by ~1e-2; a reset draws them afresh
-        for key, before in critic_before.items(True, True):
-            after = algo.loss.qvalue_network_params.get(key)
-            assert not torch.allclose(before, after, atol=0.05), key
-        assert all(s["step"] == 50 for s in algo.critic_opt.state.values())  # the optimiser started over
+        for i, (before, after) in enumerate(zip(critic_before, algo.critics.params())):
+            assert not torch.allclose(before, after, atol=0.05), i
+        # the critics' optimiser state started over; the actor's carried on
+        assert all(algo.optimizer.state[p]["step"] == 50 for p in algo.critics.params())
+        assert all(algo.optimizer.state[p]["step"] == 350 for p in algo.policy.parameters())
 
 
 def test_without_a_reset_the_critics_carry_over():
@@ -141,7 +142,7 @@ def test_rune_bonus_follows_its_schedule_and_the_served_models_member_std():
     algo.add(constant)
     out = algo.update()
     assert math.isclose(out["rune/beta"], 0.05 * 0.99 ** 200, rel_tol=1e-9)
-    assert math.isclose(out["rune/bonus"], out["rune/beta"] * 2.0, rel_tol=1e-5)
+    assert math.isclose(float(out["rune/bonus"]), out["rune/beta"] * 2.0, rel_tol=1e-5)
 
 
 def test_hybrid_replay_takes_its_share_from_the_newest_transitions():

@@ -47,7 +47,7 @@ def test_local_run_finishes_records_everything_and_beats_random(tiny_run):
     assert f"run folder: {run_dir}" in out
     random_line = re.search(r"for reference, Pendulum-v1 at 7,000 env steps: random policy (-[\d,.]+)", out)
     assert random_line, out[-2000:]
-    # the learner measured it on its evaluation episodes: the same figure as the test's own
+    # the evaluator measured it on its evaluation episodes: the same figure as the test's own
     assert abs(float(random_line.group(1).replace(",", "")) - random_return("Pendulum-v1")) < 1.0
 
     log_path = run_dir / "log.mcap"
@@ -85,14 +85,17 @@ def test_local_run_finishes_records_everything_and_beats_random(tiny_run):
     weights = S.decode((run_dir / "policy_final.pb").read_bytes(), S.PolicyWeights)
     from_message(weights)
     scalars = tensorboard_scalars(run_dir / "tensorboard")
-    for tag in ("learner/eval_return", "learner/eval_predicted_return", "learner/train_return",
+    for tag in ("evaluator/eval_return", "evaluator/eval_predicted_return", "learner/train_return",
                 "learner/loss/critic", "learner/updates_per_s", "reward-service/heldout_accuracy",
                 "reward-service/env_reward_agreement", "reward-service/labels", "reward-service/train_loss"):
         assert scalars.get(tag), f"no TensorBoard scalar {tag}: {sorted(scalars)}"
     assert max(v for _, v in scalars["reward-service/labels"]) == 100
 
-    # learned from preferences: the last evaluation on the true reward beats a random policy
-    final = [m.msg for m in log_messages(log_path, "metrics/learner") if "eval_return" in m.msg.values][-1]
+    # learned from preferences: the last evaluation (the evaluator's, of the learner's final
+    # policy; the learner's loop evaluates nothing) on the true reward beats a random policy
+    assert not any("eval_return" in v for v in learner)
+    final = [m.msg for m in log_messages(log_path, "metrics/evaluator") if "eval_return" in m.msg.values][-1]
+    assert final.values["eval_env_steps"] >= 7000
     baseline = random_return("Pendulum-v1")
     assert final.values["eval_return"] > baseline + 300, (final.values["eval_return"], baseline)
     assert final.values["reward_model_version"] >= 3

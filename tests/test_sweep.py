@@ -111,7 +111,7 @@ def test_a_sweep_runs_through_pbrl_launch_on_a_cluster_file(procs, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cluster = write_sweep(tmp_path, {"connect": endpoint, "restart_backoff_s": 0.5, "hosts": {"here": {"roles": [
         {"role": "router", "args": ["--listen", endpoint]}, {"role": "recorder"}, {"role": "learner"},
-        {"role": "actor", "id": "actor-0"}]}}}, "cluster.yaml")
+        {"role": "evaluator"}, {"role": "actor", "id": "actor-0"}]}}}, "cluster.yaml")
     path = write_sweep(tmp_path, {"name": "c", "base": FAST_BASE, "settings": {"fast": {"learner.sac.lr": 0.001}},
                                   "seeds": [3]})
     out = tmp_path / "out"
@@ -169,7 +169,7 @@ def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
                                "s.yaml", "s")
     cluster = write_sweep(tmp_path, {"connect": "tcp/10.0.0.1:7447", "config": "deploy/run.yaml", "hosts": {
         "head": {"roles": [{"role": "router", "args": ["--listen", "tcp/0.0.0.0:7447"]},
-                           {"role": "recorder", "args": ["--out", "runs/{run}/log.mcap"]}, "learner"]},
+                           {"role": "recorder", "args": ["--out", "runs/{run}/log.mcap"]}, "learner", "evaluator"]},
         "worker": {"ssh": "pbrl@10.0.0.2", "workdir": "pbrl", "python": ".venv/bin/python", "roles": [
             {"role": "actor", "id": "actor-0", "args": ["--seed", "0"]}, {"role": "actor", "id": "actor-1"}]}}},
         "cluster.yaml")
@@ -195,6 +195,10 @@ def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
     # the whole section, so the keys of the cluster's config: (HalfCheetah-v5, 100,000 steps) give way
     assert {"sac.lr=0.001", "seed=1", "total_env_steps=600", "eval_every_steps=200", "sac.hidden=[32, 32]",
             "sac.batch_size=32", "env=Pendulum-v1", "sac.gamma=0.99", "reward=env"} <= sets, sets
+    evaluator = by_name["evaluator"].argv   # the learner section's evaluation keys, and only those
+    sets = {evaluator[i + 1] for i, a in enumerate(evaluator) if a == "--set"}
+    assert {"seed=1", "eval_every_steps=200", "env=Pendulum-v1", "reward=env"} <= sets, sets
+    assert not any(s.startswith(("sac.", "total_env_steps")) for s in sets), sets
     actors = [by_name["actor-0"], by_name["actor-1"]]
     assert [a.argv[a.argv.index("--seed") + 1] for a in actors] == ["100", "101"]
     assert all(a.argv.count("--seed") == 1 for a in actors)

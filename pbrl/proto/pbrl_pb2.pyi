@@ -103,7 +103,7 @@ class TrajectoryChunk(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., env_id: _Optional[str] = ..., env_index: _Optional[int] = ..., obs: _Optional[_Union[Array, _Mapping]] = ..., action: _Optional[_Union[Array, _Mapping]] = ..., env_reward: _Optional[_Union[Array, _Mapping]] = ..., terminated: _Optional[_Union[Array, _Mapping]] = ..., truncated: _Optional[_Union[Array, _Mapping]] = ..., episode_id: _Optional[_Union[Array, _Mapping]] = ..., episode_step: _Optional[_Union[Array, _Mapping]] = ..., policy_version: _Optional[_Union[Array, _Mapping]] = ..., next_obs_step: _Optional[_Union[Array, _Mapping]] = ..., next_obs: _Optional[_Union[Array, _Mapping]] = ..., qpos: _Optional[_Union[Array, _Mapping]] = ..., qvel: _Optional[_Union[Array, _Mapping]] = ..., sim_time: _Optional[_Union[Array, _Mapping]] = ..., log_prob: _Optional[_Union[Array, _Mapping]] = ..., reset_seed: _Optional[_Union[Array, _Mapping]] = ..., success: _Optional[_Union[Array, _Mapping]] = ..., end: _Optional[int] = ...) -> None: ...
 
 class PolicyWeights(_message.Message):
-    __slots__ = ("header", "version", "algo", "spec_json", "tensors", "learner_step", "env_steps", "end")
+    __slots__ = ("header", "version", "algo", "spec_json", "tensors", "learner_step", "env_steps", "final", "end")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     ALGO_FIELD_NUMBER: _ClassVar[int]
@@ -111,6 +111,7 @@ class PolicyWeights(_message.Message):
     TENSORS_FIELD_NUMBER: _ClassVar[int]
     LEARNER_STEP_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
+    FINAL_FIELD_NUMBER: _ClassVar[int]
     END_FIELD_NUMBER: _ClassVar[int]
     header: Header
     version: int
@@ -119,8 +120,9 @@ class PolicyWeights(_message.Message):
     tensors: _containers.RepeatedCompositeFieldContainer[NamedArray]
     learner_step: int
     env_steps: int
+    final: bool
     end: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., version: _Optional[int] = ..., algo: _Optional[str] = ..., spec_json: _Optional[str] = ..., tensors: _Optional[_Iterable[_Union[NamedArray, _Mapping]]] = ..., learner_step: _Optional[int] = ..., env_steps: _Optional[int] = ..., end: _Optional[int] = ...) -> None: ...
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., version: _Optional[int] = ..., algo: _Optional[str] = ..., spec_json: _Optional[str] = ..., tensors: _Optional[_Iterable[_Union[NamedArray, _Mapping]]] = ..., learner_step: _Optional[int] = ..., env_steps: _Optional[int] = ..., final: _Optional[bool] = ..., end: _Optional[int] = ...) -> None: ...
 
 class FlowControl(_message.Message):
     __slots__ = ("header", "window_chunks", "credits", "end")
