@@ -10,9 +10,11 @@ import json
 import os
 import platform
 import signal
+import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterable, Sequence
 
 from pbrl.ports import free_port, wait_for_port  # noqa: F401  (re-exported for the benchmarks)
 
@@ -30,16 +32,64 @@ def report(result: dict, json_path: str | None) -> None:
             json.dump(result, f, indent=2)
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds a live process has used so far, all its threads together."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def pin(pid: int, cpus: Iterable[int]) -> None:
+    """Restrict every thread of a process (and the threads it starts later) to ``cpus``."""
+    cpus = set(cpus)
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except FileNotFoundError:
+        return
+    for tid in tids:
+        try:
+            os.sched_setaffinity(tid, cpus)
+        except (ProcessLookupError, OSError):
+            pass  # a thread that ended meanwhile
+
+
 class Cluster:
-    def __init__(self, log_dir: str):
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+    """A router and roles as subprocesses. By default the router listens on a free loopback port;
+    ``listen``/``endpoint`` and the ``prefix`` of a command (e.g. ``ip netns exec NS``) place
+    processes elsewhere, ``connect`` gives a role another endpoint of the same router."""
+
+    def __init__(self, log_dir: str, endpoint: str | None = None, listen: str | None = None,
+                 router_prefix: Sequence[str] = ()):
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.log_dir = log_dir
         self.procs: list[subprocess.Popen] = []
-        self.start("router", "router", "--listen", self.endpoint, bus=False)
-        time.sleep(0.5)
+        self.router = self.start("router", "router", "--listen", listen or self.endpoint, bus=False,
+                                 prefix=router_prefix)
+        try:
+            self._wait_for_router(30.0)
+        except BaseException:
+            self.close()
+            raise
 
-    def start(self, name: str, *args: str, bus: bool = True) -> subprocess.Popen:
-        cmd = [sys.executable, "-m", "pbrl.cli", *args] + (["--connect", self.endpoint] if bus else [])
+    def _wait_for_router(self, timeout: float) -> None:
+        """Until the router accepts connections at ``endpoint`` (tcp/HOST:PORT), at most ``timeout``."""
+        host, port = self.endpoint.split("/", 1)[1].rsplit(":", 1)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex((host, int(port))) == 0:
+                    time.sleep(0.2)
+                    return
+            if self.router.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise RuntimeError(f"the router did not listen on {self.endpoint} within {timeout:.0f} s "
+                           f"(see {self.log_dir}/router.log)")
+
+    def start(self, name: str, *args: str, bus: bool = True, prefix: Sequence[str] = (),
+              connect: str | None = None) -> subprocess.Popen:
+        cmd = [*prefix, sys.executable, "-m", "pbrl.cli", *args] + (
+            ["--connect", connect or self.endpoint] if bus else [])
         out = open(os.path.join(self.log_dir, f"{name}.log"), "wb")
         p = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
         self.procs.append(p)
