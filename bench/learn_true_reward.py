@@ -3,7 +3,7 @@
     python bench/learn_true_reward.py [--algo sac|ppo|both] [--sac-steps 100000] [--ppo-steps 500000] [--json PATH]
 
 SAC on HalfCheetah-v5 (goal: evaluation return >= 6000 at 100k env steps) and PPO on Hopper-v5
-(goal >= 1500 at 500k), each as 1 learner + 2 actor processes through a router. Prints the
+(goal >= 1500 at 500k), each as 1 learner, its evaluator and 2 actor processes through a router. Prints the
 evaluation-return curve (deterministic policy, true reward) against env steps, and wall time.
 """
 
@@ -22,8 +22,7 @@ sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import Cluster, machine  # noqa: E402
 
-EVAL = re.compile(r"env steps (\d+): eval return (-?[\d.]+)")
-FINAL = re.compile(r"finished at (\d+) env steps: eval return (-?[\d.]+)")
+EVAL = re.compile(r"at (\d+) env steps: eval return (-?[\d.]+)")  # the evaluator's log lines
 
 
 def run(algo: str, env: str, steps: int, eval_every: int, actors: int, extra: list[str]) -> dict:
@@ -31,20 +30,19 @@ def run(algo: str, env: str, steps: int, eval_every: int, actors: int, extra: li
     run_id = f"{algo}{os.getpid()}"
     start = time.monotonic()
     with Cluster(logs) as cluster:
+        schedule = ["--set", f"eval_every_steps={eval_every}", "--set", "eval_episodes=5"]
+        evaluator = cluster.start("evaluator", "evaluator", "--run", run_id, "--env", env, *schedule)
         learner = cluster.start("learner", "learner", "--run", run_id, "--algo", algo, "--env", env,
-                                "--total-env-steps", str(steps), "--set", f"eval_every_steps={eval_every}",
-                                "--set", "eval_episodes=5", *extra)
+                                "--total-env-steps", str(steps), *schedule, *extra)
         for i in range(actors):
             seed_steps = ["--seed-steps", str(5000 // actors)] if algo == "sac" else []
             cluster.start(f"actor-{i}", "actor", "--run", run_id, "--id", f"actor-{i}", "--env", env,
                           "--seed", str(i), *seed_steps)
         learner.wait()
+        evaluator.wait()  # it exits after evaluating the learner's final policy
     wall = time.monotonic() - start
-    text = open(os.path.join(logs, "learner.log")).read()
+    text = open(os.path.join(logs, "evaluator.log")).read()
     curve = [(int(s), float(r)) for s, r in EVAL.findall(text)]
-    final = FINAL.findall(text)
-    if final and (not curve or curve[-1][0] != int(final[-1][0])):
-        curve.append((int(final[-1][0]), float(final[-1][1])))
     return {"algo": algo, "env": env, "env_steps": steps, "actors": actors, "wall_s": round(wall, 1),
             "curve": curve, "final_eval_return": curve[-1][1] if curve else None, "logs": logs}
 

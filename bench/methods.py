@@ -45,7 +45,7 @@ def curve(log_path: str) -> list[dict]:
     points: dict[int, dict] = {}
     labels = 0
     with LogReader(log_path) as log:
-        for m in log.messages(["metrics/learner", "metrics/reward-service"]):
+        for m in log.messages(["metrics/evaluator", "metrics/learner", "metrics/reward-service"]):
             values = m.msg.values
             if m.msg.role == "reward-service":
                 labels = int(values.get("labels", labels))

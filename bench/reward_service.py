@@ -1,14 +1,23 @@
 """Reward service figures: prediction latency over zenoh, acquisition time, one training update.
 
-    python bench/reward_service.py [--json PATH] [--requests 200]
+    python bench/reward_service.py [--json PATH] [--requests 200] [--device auto|cpu|cuda|cuda:N] [--quick]
 
 1. predict: a router and a real ``pbrl reward-service`` process (5 members, default hidden sizes,
    HalfCheetah-sized inputs: 17 obs + 6 action dims) serving a model it loads from its state dir;
-   this process asks reward/predict for 10,000 (s,a) at a time. Goal: median <= 5 ms.
+   this process asks reward/predict for 10,000 (s,a) at a time. Goal: median <= 5 ms. This
+   process also times a bare forward of the same sizes, written here in plain torch (one baddbmm
+   per layer over stacked member weights, in-place activations; no input normalisation, no
+   mean/std, no messages) on the same device, in rounds with the requests (a fifth of the
+   requests back to back, then as many bare forwards, five times): ``predict_vs_bare`` = bare
+   median / service median, goal >= 0.9 (the service adds at most about 10 % to the arithmetic).
 2. acquisition over 1,000 candidate pairs of 50 steps (default ensemble of 3): cold (every
    candidate segment's member returns computed) and warm (returns cached, as the service keeps
    them between model versions), for each acquisition function. Goal: <= 50 ms.
 3. one training update (default config: from scratch, 50 epochs, minibatch 64) on 1,000 labels.
+
+Everything runs on ``--device`` (default auto: CUDA where torch sees it; the service gets it as
+``reward_service.device``); ``device`` in the output says which. ``--quick`` is a smoke-test size
+(20 requests, 100 candidate pairs, 100 labels for 3 epochs), not figures to quote.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path[:1] = [str(REPO)]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import free_port, machine, report, wait_for_port  # noqa: E402
+from pbrl import devices  # noqa: E402
 from pbrl import schema as S  # noqa: E402
 from pbrl.bus import Bus  # noqa: E402
 from pbrl.config import BusConfig  # noqa: E402
@@ -42,9 +52,47 @@ from reward_service.store import StateStore  # noqa: E402
 from reward_service.training import PairData, fit, preference_probs, segment_inputs  # noqa: E402
 
 OBS, ACT, H = 17, 6, 50
+WARMUP = 10
+ROUNDS = 5   # predict: rounds of service requests, then as many bare forwards
 
 
-def bench_predict(requests: int, batch: int = 10_000) -> dict:
+def timed(f, n: int) -> list[float]:
+    """Seconds of each of ``n`` calls of f, back to back."""
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        f()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class BareForward:
+    """The reference: a batched MLP of the model's sizes in plain torch (not pbrl's code), its
+    weights [K, fan_in, fan_out] and biases [K, 1, fan_out] stacked over the K members."""
+
+    def __init__(self, members: int, sizes: list[int], device: torch.device):
+        g = torch.Generator().manual_seed(1)
+        self.weights = [(torch.rand(members, i, o, generator=g) - 0.5).to(device) for i, o in zip(sizes, sizes[1:])]
+        self.biases = [(torch.rand(members, 1, o, generator=g) - 0.5).to(device) for o in sizes[1:]]
+        self.device = device
+
+    @torch.inference_mode()
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        h = x.expand(len(self.weights[0]), *x.shape)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if i < len(self.weights) - 1:
+                torch.nn.functional.leaky_relu(h, 0.01, inplace=True)
+        sync(self.device)
+        return h.squeeze(-1)
+
+
+def bench_predict(requests: int, device: torch.device, batch: int = 10_000) -> dict:
     cfg = RewardServiceConfig()
     model = RewardEnsemble(OBS, ACT, 5, cfg.hidden_sizes, generator=torch.Generator().manual_seed(0))
     model.version = 1
@@ -67,9 +115,10 @@ def bench_predict(requests: int, batch: int = 10_000) -> dict:
         start("router", "--listen", endpoint)
         wait_for_port(port)
         service = start("reward-service", "--run", run, "--connect", endpoint, "--state-dir", str(tmp / "state"),
-                        "--set", "ensemble_size=5")
+                        "--set", "ensemble_size=5", "--set", f"device={device}")
         for line in service.stdout:
             if "ready" in line:
+                served_on = line.rsplit("device ", 1)[-1].strip()
                 break
         else:
             raise RuntimeError(f"the reward service exited with {service.wait()} before it was ready")
@@ -77,15 +126,21 @@ def bench_predict(requests: int, batch: int = 10_000) -> dict:
         request = S.RewardPredictRequest()
         S.pack(rng.standard_normal((batch, OBS), dtype=np.float32), request.obs)
         S.pack(rng.uniform(-1, 1, (batch, ACT)).astype(np.float32), request.action)
+        bare = BareForward(5, [OBS + ACT, *cfg.hidden_sizes, 1], device)
+        x = torch.from_numpy(np.concatenate([S.unpack(request.obs), S.unpack(request.action)], 1)).to(device)
         with Bus(BusConfig(connect=[endpoint]), run, role="bench", process_id="bench") as bus:
-            times = []
-            for i in range(requests + 10):
-                t = time.perf_counter()
+            def ask():
                 [reply] = bus.query(bus.topics.reward_predict, S.RewardPredictReply, request, timeout=10)
-                dt = time.perf_counter() - t
                 assert not reply.msg.error, reply.msg.error
-                if i >= 10:  # warm-up
-                    times.append(dt)
+                return reply
+
+            for _ in range(WARMUP):
+                reply, _ = ask(), bare(x)
+            times, bare_times = [], []
+            per_round = max(1, requests // ROUNDS)
+            for _ in range(ROUNDS):   # rounds of each, back to back: both see the machine as it is
+                times += timed(ask, per_round)
+                bare_times += timed(lambda: bare(x), per_round)
         assert S.unpack(reply.msg.member_reward).shape == (5, batch)
     finally:
         for p in started:
@@ -93,16 +148,21 @@ def bench_predict(requests: int, batch: int = 10_000) -> dict:
                 os.killpg(p.pid, signal.SIGTERM)
                 p.wait(10)
     ms = np.array(times) * 1e3
+    bare_ms = float(np.median(bare_times)) * 1e3
     obs, act = S.unpack(request.obs), S.unpack(request.action)
+    model.to(device)
     compute = []
-    for _ in range(20):  # the same model evaluated in this process: the part that is not transport
+    for _ in range(max(20, requests // 10)):  # the same model in this process: the part that is not transport
         t = time.perf_counter()
         model.predict(obs, act)
         compute.append((time.perf_counter() - t) * 1e3)
-    return {"predict_batch": batch, "predict_members": 5, "predict_requests": requests,
+    return {"device": served_on, "predict_batch": batch, "predict_members": 5, "predict_requests": requests,
             "predict_median_ms": round(float(np.median(ms)), 2),
             "predict_p90_ms": round(float(np.percentile(ms, 90)), 2),
             "predict_compute_only_median_ms": round(statistics.median(compute), 2),
+            "predict_bare_forward_median_ms": round(bare_ms, 2),
+            "predict_vs_bare": round(bare_ms / float(np.median(ms)), 3),
+            "predict_vs_bare_goal": 0.9,
             "predict_goal_ms": 5}
 
 
@@ -115,15 +175,17 @@ def filled_pool(segments: int) -> SegmentPool:
     return pool
 
 
-def bench_acquisition(pairs: int = 1000, m: int = 10, repeats: int = 5) -> dict:
+def bench_acquisition(device: torch.device, pairs: int = 1000, m: int = 10, repeats: int = 5) -> dict:
     cfg = RewardServiceConfig()
     pool = filled_pool(2 * pairs)
-    model = RewardEnsemble(OBS, ACT, cfg.ensemble_size, cfg.hidden_sizes, generator=torch.Generator().manual_seed(0))
+    model = RewardEnsemble(OBS, ACT, cfg.ensemble_size, cfg.hidden_sizes,
+                           generator=torch.Generator().manual_seed(0)).to(device)
     rng = np.random.default_rng(2)
 
     def score(obs, act):
         with torch.no_grad():
-            return model.segment_returns(torch.from_numpy(segment_inputs(obs, act, False))).numpy()
+            x = torch.from_numpy(segment_inputs(obs, act, False)).to(device)
+            return model.segment_returns(x).cpu().numpy()
 
     def once(name: str, key) -> float:
         t = time.perf_counter()
@@ -149,8 +211,8 @@ def bench_acquisition(pairs: int = 1000, m: int = 10, repeats: int = 5) -> dict:
     return out
 
 
-def bench_training(labels: int = 1000) -> dict:
-    cfg = RewardServiceConfig()
+def bench_training(device: torch.device, labels: int = 1000, epochs: int = 50) -> dict:
+    cfg = RewardServiceConfig(device=str(device), epochs=epochs)
     rng = np.random.default_rng(3)
     w = rng.standard_normal(OBS)
     segs = rng.standard_normal((2 * labels, H, OBS + ACT)).astype(np.float32)
@@ -159,7 +221,7 @@ def bench_training(labels: int = 1000) -> dict:
                     rng.random(labels) < cfg.heldout_fraction)
     model = RewardEnsemble(OBS, ACT, cfg.ensemble_size, cfg.hidden_sizes)
     fit(model, PairData(data.left[:64], data.right[:64], data.y[:64], np.zeros(64, bool)),
-        RewardServiceConfig(epochs=1), rng)  # first-call costs (lazy imports) are not the update
+        RewardServiceConfig(epochs=1, device=str(device)), rng)  # first-call costs (lazy imports) are not the update
     result = fit(model, data, cfg, rng)
     return {"train_labels": labels, "train_members": cfg.ensemble_size, "train_hidden": cfg.hidden_sizes,
             "train_epochs": result.epochs, "train_update_s": round(result.seconds, 2),
@@ -170,11 +232,19 @@ def bench_training(labels: int = 1000) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", help="write the figures to this file")
-    parser.add_argument("--requests", type=int, default=200, help="timed predict requests")
+    parser.add_argument("--requests", type=int, help="timed predict requests (default 200; --quick 20)")
+    parser.add_argument("--device", default="auto", help="auto (CUDA if torch sees one), cpu, cuda or cuda:N")
+    parser.add_argument("--quick", action="store_true", help="a smoke-test size: 20 requests, 100 candidate "
+                                                             "pairs, 100 labels for 3 epochs")
     args = parser.parse_args()
+    device = devices.resolve(args.device, "--device")
     torch.set_num_threads(1)
-    result = {**bench_predict(args.requests), **bench_acquisition(), **bench_training(),
-              "torch_threads": 1, "machine": machine()}
+    requests = args.requests or (20 if args.quick else 200)
+    sizes = ({"pairs": 100, "repeats": 2}, {"labels": 100, "epochs": 3}) if args.quick else ({}, {})
+    result = {**bench_predict(requests, device), **bench_acquisition(device, **sizes[0]),
+              **bench_training(device, **sizes[1]), "quick": args.quick, "torch_threads": 1,
+              "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+              "machine": machine()}
     report(result, args.json)
 
 

@@ -299,7 +299,7 @@ REFERENCES = Path(__file__).with_name("references.yaml")
 
 def references(env: str, steps: int, reward: str, final: float, random: float | None) -> list[str]:
     """What the run's final return compares with: a random policy on the same evaluation episodes
-    (the learner measures it), and the zero-label and true-reward runs measured for this env and
+    (the evaluator measures it), and the zero-label and true-reward runs measured for this env and
     size (deploy/references.yaml, from BENCHMARKS.md)."""
     lines = [f"random policy {random:,.1f}"] if random is not None else []
     measured = (yaml.safe_load(REFERENCES.read_text()) or {}).get(env, {}).get(steps)

@@ -13,6 +13,13 @@ The members' weights are stacked ([K, fan_in, fan_out]), so one batched matmul p
 every member; each member still has its own parameters, initialisation and (under Adam) optimiser
 state. Observations and actions of any shape are flattened per step; inputs are standardised with
 ``in_mean``/``in_std`` buffers that travel with the weights.
+
+The model computes on the device it was moved to (``model.to(device)``); inputs may come as numpy
+or tensors on any device and are moved once per call. :meth:`~RewardEnsemble.predict` hands its
+results back on the inputs' device (the CPU for numpy), :meth:`~RewardEnsemble.raw` and
+:meth:`~RewardEnsemble.segment_returns` on the model's. Snapshots are always CPU tensors, whatever
+device wrote them. Without gradients (``torch.no_grad``) :meth:`~RewardEnsemble.raw` takes an
+evaluation path that allocates nothing per row block on the CPU (see :meth:`_evaluate`).
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ from pbrl.schema import RewardModelSnapshot, pack_named, unpack_named
 
 SPEC_KIND = "mlp_ensemble"
 LEAKY_SLOPE = 0.01  # Christiano et al. 2017: leaky ReLU, alpha 0.01
+CPU_BLOCK_ROWS = 2048  # rows per block of a CPU evaluation: its intermediates stay in the cache and
+                       # in one reused workspace (a fresh 10,000-row intermediate costs page faults)
 
 
 def _tensor(x) -> Tensor:
@@ -86,6 +95,16 @@ class RewardEnsemble(nn.Module):
         self.norm_std = 1.0
         self.num_labels = 0
         self.heldout_accuracy = float("nan")
+        self._workspace: Tensor | None = None   # the CPU evaluation's reused intermediates
+
+    def __getstate__(self):  # copies (deepcopy, pickle) do not carry the workspace
+        state = self.__dict__.copy()
+        state["_workspace"] = None
+        return state
+
+    @property
+    def device(self) -> torch.device:
+        return self.in_mean.device
 
     # ------------------------------------------------------------------ description
 
@@ -134,19 +153,100 @@ class RewardEnsemble(nn.Module):
         return flat_inputs(o, a, False, lead)
 
     def raw(self, x: Tensor) -> Tensor:
-        """Unnormalised rewards. x: [M, input_dim] (every member sees the same inputs) or
-        [K, M, input_dim] (member k sees x[k]) -> [K, M]."""
+        """Unnormalised rewards on the model's device. x: [M, input_dim] (every member sees the same
+        inputs) or [K, M, input_dim] (member k sees x[k]), on any device -> [K, M]."""
+        x = x.to(self.device)
+        if x.dim() == 2 and not torch.is_grad_enabled():
+            return self._evaluate(x)
         x = (x - self.in_mean) / self.in_std
         n_layers = len(self.weights)
         if x.dim() == 2:  # shared inputs: one GEMM for the first layer of every member
             w0 = self.weights[0]
-            h = (x @ w0.permute(1, 0, 2).reshape(self.input_dim, -1)).reshape(x.shape[0], self.members, -1)
+            h = (x @ w0.permute(1, 0, 2).reshape(self.input_dim, -1)).reshape(x.shape[0], self.members, w0.shape[2])
             h = h.permute(1, 0, 2) + self.biases[0]
         else:
             h = torch.baddbmm(self.biases[0], x, self.weights[0])
         for i in range(1, n_layers):
             h = torch.baddbmm(self.biases[i], nn.functional.leaky_relu(h, LEAKY_SLOPE), self.weights[i])
         return h.squeeze(-1)
+
+    def _evaluate(self, x: Tensor, out: Tensor | None = None) -> Tensor:
+        """:meth:`raw` of shared inputs x [M, input_dim] (on the model's device) without gradients,
+        into ``out`` [K, M] when given.
+
+        Every layer's output is kept as [rows, K*H] (the members' units side by side), so that
+        the first layer of every member is one GEMM, [M, D+1] x [D+1, K*H] (the inputs carry a
+        column of ones, the weights the biases as their last row), each hidden layer after it one
+        batched matmul over the members (bias fused) written in place into that layout, and the
+        output layer one GEMM against the block-diagonal [K*H, K] of the members' output weights.
+        Activations are in place. On the CPU the rows go in blocks of CPU_BLOCK_ROWS through one
+        workspace kept between calls, so a call allocates only its result; on a GPU the whole
+        batch goes at once."""
+        K, M = self.members, x.shape[0]
+        if out is None:
+            out = torch.empty(K, M, device=x.device)
+        if M == 0:
+            return out
+        D = self.input_dim
+        w0 = torch.cat([self.weights[0], self.biases[0]], 1).permute(1, 0, 2).reshape(D + 1, -1)
+        if self.hidden:
+            w_out = torch.block_diag(*self.weights[-1].unbind(0))   # [K*H, K]
+            b_out = self.biases[-1].reshape(K)
+        block = M if x.device.type != "cpu" else min(M, CPU_BLOCK_ROWS)
+        ws = self._take_workspace(sum(math.prod(s) for s in self._block_shapes(block)), x.device)
+        try:
+            bufs = None
+            for r in range(0, M, block):
+                c = min(block, M - r)
+                if bufs is None or c != block:
+                    bufs = self._blocks(ws, self._block_shapes(c), x.device)
+                xa = bufs[0]                                                   # [c, D+1]
+                torch.sub(x[r:r + c], self.in_mean, out=xa[:, :D]).div_(self.in_std)
+                xa[:, D].fill_(1.0)
+                h = torch.mm(xa, w0, out=bufs[1])                              # [c, K*H] (no hidden: [c, K])
+                for i in range(1, len(self.weights) - 1):
+                    nn.functional.leaky_relu_(h, LEAKY_SLOPE)
+                    nxt = bufs[i + 1]
+                    torch.baddbmm(self.biases[i], h.view(c, K, -1).transpose(0, 1), self.weights[i],
+                                  out=nxt.view(c, K, -1).transpose(0, 1))
+                    h = nxt
+                if self.hidden:
+                    nn.functional.leaky_relu_(h, LEAKY_SLOPE)
+                    h = torch.addmm(b_out, h, w_out, out=bufs[-1])             # [c, K]
+                out[:, r:r + c] = h.t()
+        finally:
+            if ws is not None:
+                self._workspace = ws
+        return out
+
+    def _block_shapes(self, rows: int) -> list[tuple[int, ...]]:
+        """The buffers of a block of ``rows`` inputs: the inputs with their ones [rows, D+1], each
+        layer's output [rows, K*H_i], the last [rows, K]."""
+        return [(rows, self.input_dim + 1)] + [(rows, self.members * h) for h in [*self.hidden, 1]]
+
+    @staticmethod
+    def _blocks(ws: Tensor | None, shapes: list[tuple[int, ...]], device) -> list[Tensor]:
+        """Buffers of these shapes: consecutive views of ``ws`` when given, else new tensors."""
+        if ws is None:
+            return [torch.empty(shape, device=device) for shape in shapes]
+        out, at = [], 0
+        for shape in shapes:
+            n = math.prod(shape)
+            out.append(ws[at:at + n].view(shape))
+            at += n
+        return out
+
+    def _take_workspace(self, size: int, device: torch.device) -> Tensor | None:
+        """The CPU evaluation's workspace of at least ``size`` floats, kept between calls (None on a
+        GPU, whose allocator caches). It is taken out of the model while in use, so that a second
+        thread evaluating at the same time makes its own."""
+        if device.type != "cpu":
+            return None
+        ws, self._workspace = self._workspace, None
+        if ws is None or ws.numel() < size:
+            with torch.inference_mode(False):   # usable outside inference mode too
+                ws = torch.empty(size, device=device)
+        return ws
 
     def segment_returns(self, x: Tensor) -> Tensor:
         """Undiscounted raw returns. x: [N, H, input_dim] or [K, N, H, input_dim] -> [K, N]."""
@@ -157,9 +257,18 @@ class RewardEnsemble(nn.Module):
     @torch.no_grad()
     def predict(self, obs, act=None) -> tuple[Tensor, Tensor, Tensor]:
         """Normalised rewards of a batch: obs [B, *obs_shape], act [B, *act_shape] (or None for a
-        state-only model) -> (members [K, B], mean [B], std [B])."""
-        members = (self.raw(self.inputs(obs, act)) - self.norm_mean) / self.norm_std
-        return members, members.mean(0), members.std(0, unbiased=False)
+        state-only model) -> (members [K, B], mean [B], std [B]), on the device the inputs came
+        on (numpy: the CPU), whatever device the model computes on: one transfer each way."""
+        x = self.inputs(obs, act)
+        K, B = self.members, x.shape[0]
+        result = torch.empty(K + 2, B, device=self.device)        # members, mean, std: one transfer back
+        members, mean, std = result[:K], result[K], result[K + 1]
+        self._evaluate(x.to(self.device), out=members)
+        members.sub_(self.norm_mean).div_(self.norm_std)
+        torch.mean(members, 0, out=mean)
+        torch.mean((members - mean).square_(), 0, out=std).sqrt_()   # the population std
+        result = result.to(x.device)
+        return result[:K], result[K], result[K + 1]
 
     # ------------------------------------------------------------------ snapshots
 
@@ -173,8 +282,9 @@ class RewardEnsemble(nn.Module):
         return msg
 
     @classmethod
-    def from_snapshot(cls, msg: RewardModelSnapshot) -> "RewardEnsemble":
-        """Rebuild a published model; raises ValueError if the snapshot does not describe one."""
+    def from_snapshot(cls, msg: RewardModelSnapshot, device: torch.device | str | None = None) -> "RewardEnsemble":
+        """Rebuild a published model (on ``device``, default the CPU); raises ValueError if the
+        snapshot does not describe one."""
         try:
             spec = json.loads(msg.spec_json)
         except json.JSONDecodeError as exc:
@@ -201,4 +311,4 @@ class RewardEnsemble(nn.Module):
         model.norm_std = float(msg.norm_std)
         model.num_labels = int(msg.num_labels)
         model.heldout_accuracy = float(msg.heldout_accuracy)
-        return model
+        return model if device is None else model.to(device)

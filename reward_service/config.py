@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from pbrl import envs
+from pbrl import devices, envs
 from pbrl.config import ENV_SPEC, ConfigError
 from reward_service.acquisition import NAMES as ACQUISITIONS
 
@@ -22,6 +22,8 @@ MAX_REPEAT_PAIR = 100_000   # copies of the repeated pair: candidates are scored
 class RewardServiceConfig:
     seed: int = 0
     torch_threads: int = 1
+    device: str = "auto"               # auto | cpu | cuda | cuda:N: where the ensemble trains, serves
+                                       # reward/predict and scores candidates (auto: CUDA if torch sees it)
     env: str = field(default="", metadata=ENV_SPEC)  # the run's env spec (pbrl.envs): chunks must fit its sizes
                                        # ("": the first chunk's sizes are the pool's)
     max_predict_rows: int = 100_000    # rows of one reward/predict request
@@ -108,6 +110,7 @@ class RewardServiceConfig:
     def __post_init__(self):
         if self.env:
             self.env = envs.key(self.env)
+        devices.check(self.device, "reward_service.device")
         if self.acquisition not in ACQUISITIONS:
             raise ConfigError(f"reward_service.acquisition {self.acquisition!r} is not one of "
                               f"{', '.join(ACQUISITIONS)}")

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from pbrl import devices
 from pbrl.bus import Bus
 from pbrl.config import bus_config_from_args
 from pbrl.process import EXIT_STOP_RUN, StopSignal, role_config, role_parser
@@ -42,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="first write a new state directory from this run's log (pbrl resume)")
     args = parser.parse_args(argv)
     cfg = role_config(args, "reward_service", RewardServiceConfig)
+    device = devices.resolve(cfg.device, "reward_service.device")  # refused here, before the bus
     torch.set_num_threads(cfg.torch_threads)
     state_dir = Path(args.state_dir) if args.state_dir else Path("state") / args.run / args.id
     try:
@@ -60,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         with Bus(bus_config_from_args(args), args.run, ROLE, args.id, announce=False) as bus:
             service = RewardService(cfg, bus, store)
             bus.announce()
-            print(f"{ROLE} {args.id} ready: run {args.run}, state {state_dir}", flush=True)
+            print(f"{ROLE} {args.id} ready: run {args.run}, state {state_dir}, device {device}", flush=True)
             service.run(stop)
     finally:
         store.close()

@@ -13,7 +13,8 @@ cuts them (:class:`~reward_service.pool.SegmentPool`, the run's segment_length a
 every segment that shares a step with a queried one (any issued query, answered or not) is left
 out, and up to 2,000 distinct random pairs of the rest are judged (``--test-pairs`` asks for a
 number, refused when the log cannot supply it). The correlation of r̂ with the env reward is taken
-over logged steps (queried ones included).
+over logged steps (queried ones included). The fit runs on ``--device`` (default auto: CUDA where
+torch sees it), never on the device the run's config named for its online service.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from pbrl import devices
 from pbrl.config import from_dict, merge, parse_overrides
 from pbrl.logfile import LogError, LogReader
 from pbrl.reward_nets import RewardEnsemble
@@ -177,9 +179,10 @@ def judged_accuracy(model: RewardEnsemble | None, segments: UnqueriedSegments,
     if model is None or not decided.any():
         return math.nan
     used, at = np.unique(np.concatenate([i, j]), return_inverse=True)   # score only the pairs' segments
-    x = torch.from_numpy(segment_inputs(segments.obs[used], segments.action[used], model.state_only))
+    x = torch.from_numpy(segment_inputs(segments.obs[used], segments.action[used], model.state_only)).to(model.device)
     with torch.no_grad():
-        predicted = torch.cat([model.segment_returns(x[b:b + 1024]).mean(0) for b in range(0, len(x), 1024)]).numpy()
+        predicted = torch.cat([model.segment_returns(x[b:b + 1024]).mean(0)
+                               for b in range(0, len(x), 1024)]).cpu().numpy()
     pi, pj = predicted[at[:len(i)]], predicted[at[len(i):]]
     return float(((pi > pj) == (segments.returns[i] > segments.returns[j]))[decided].mean())
 
@@ -231,8 +234,9 @@ def _accuracy(model: RewardEnsemble | None, left, right, y) -> float:
     if model is None or not decided.any():
         return math.nan
     with torch.no_grad():
-        logits = preference_logits(model, torch.from_numpy(left[decided]), torch.from_numpy(right[decided]))
-    return float(((logits.mean(0) > 0).numpy() == (y[decided] > 0.5)).mean())
+        logits = preference_logits(model, torch.from_numpy(left[decided]).to(model.device),
+                                   torch.from_numpy(right[decided]).to(model.device))
+    return float(((logits.mean(0) > 0).cpu().numpy() == (y[decided] > 0.5)).mean())
 
 
 def refit(path: str, cfg: RewardServiceConfig, relabeled: dict[str, int] | None = None,
@@ -325,12 +329,17 @@ def surf_segments(queries, cfg: RewardServiceConfig) -> tuple[np.ndarray, np.nda
     return segment_inputs(obs, act, cfg.state_only), returns
 
 
-def service_config(path: str, overrides: dict) -> RewardServiceConfig:
-    """The run's reward_service section (from its log's config) with --set overrides."""
+def service_config(path: str, overrides: dict, device: str | None = None) -> RewardServiceConfig:
+    """The run's reward_service section (from its log's config) with --set overrides, on
+    ``device`` (None: a ``device`` override, else auto; the run's own device setting, which named
+    the online machine's, is not taken). A device this machine does not have is refused
+    (ConfigError) before anything is read."""
+    device = device or overrides.get("device") or "auto"
+    devices.resolve(device, "--device")
     with LogReader(path) as log:
         log_config = log.summary().config or {}
-    return from_dict(RewardServiceConfig, merge(log_config.get("reward_service") or {}, overrides),
-                     "reward_service")
+    return from_dict(RewardServiceConfig, merge(log_config.get("reward_service") or {},
+                                                {**overrides, "device": device}), "reward_service")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -346,8 +355,9 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"judge N distinct pairs of logged segments no query used (default {JUDGED_PAIRS:,}, "
                         "or all the log has if fewer); refused when the log has fewer")
     p.add_argument("--out", help="write the refit model (RewardModelSnapshot) to this file")
+    p.add_argument("--device", help="auto (default: CUDA if torch sees one), cpu, cuda or cuda:N")
     args = p.parse_args(argv)
-    cfg = service_config(args.file, parse_overrides(args.set))
+    cfg = service_config(args.file, parse_overrides(args.set), args.device)
     relabeled = None
     if args.teacher:
         from labeler.config import LabelerConfig

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import torch
 
+from pbrl import devices
 from pbrl import validate as V
 from pbrl.bus import CACHE_MODELS, CACHE_SMALL, Bus, BusClosed
 from pbrl.process import StopSignal
@@ -52,6 +53,8 @@ log = logging.getLogger("reward_service")
 ROLE = "reward-service"
 _WARM_SEGMENTS_PER_TICK = 32
 _IDLE_MIN_S, _IDLE_MAX_S = 50e-6, 1e-3
+_PREDICT_HOT_S = 0.05   # after a reward/predict, poll at the shortest pause this long: its asker
+                        # (a relabelling loop, a benchmark) is likely to ask again at once
 
 
 def parse_parameters(text: str) -> dict[str, str]:
@@ -71,6 +74,7 @@ class RewardService:
         self.cfg = cfg
         self.bus = bus
         self.store = store
+        self.device = devices.resolve(cfg.device, "reward_service.device")
         self.rng = np.random.default_rng(cfg.seed)
         self.pool = SegmentPool(cfg.segment_length, cfg.pool_size, cfg.short_tail)
         self.book = QueryBook(store)
@@ -83,7 +87,8 @@ class RewardService:
         saved = store.load_model()
         if saved is not None:
             try:
-                self.model = RewardEnsemble.from_snapshot(decode(saved, RewardModelSnapshot, str(store.dir)))
+                self.model = RewardEnsemble.from_snapshot(decode(saved, RewardModelSnapshot, str(store.dir)),
+                                                          self.device)
                 self.fitted_upto = self.model.num_labels
             except (ValueError, KeyError, TypeError) as exc:  # MessageError is a ValueError
                 log.warning("%s/model.pb is not a usable model (%s): ignored; the model is refit from the "
@@ -108,11 +113,12 @@ class RewardService:
         self._metrics_pub = bus.publisher(t.metrics(bus.process_id))
         self._ack_pubs: dict = {}
         self._metrics_due = 0.0
+        self._predict_hot_until = 0.0
         self._warm: tuple[int, int] | None = None   # (model version, pool.next_sid) fully scored
         self.repeated = acquisition.RepeatedPair(cfg.repeat_pair) if cfg.repeat_pair else None
-        log.info("state %s: %d queries pending, %d answers (%d trainable), model v%s",
+        log.info("state %s: %d queries pending, %d answers (%d trainable), model v%s, on %s",
                  store.dir, len(self.book.pending), self.book.answered, len(self.labels),
-                 self.model.version if self.model else "-")
+                 self.model.version if self.model else "-", self.device)
 
     # ------------------------------------------------------------------ the loop
 
@@ -124,7 +130,8 @@ class RewardService:
                     pause = _IDLE_MIN_S
                 else:  # back off while idle: the machine is shared, a request resets the pause
                     time.sleep(pause)
-                    pause = min(2 * pause, _IDLE_MAX_S)
+                    if time.monotonic() >= self._predict_hot_until:
+                        pause = min(2 * pause, _IDLE_MAX_S)
         except BusClosed:
             pass
 
@@ -161,6 +168,8 @@ class RewardService:
                 self.counts["predict_errors"] += 1
             self.bus.reply(q, reply)
             q.drop()
+        if served:
+            self._predict_hot_until = time.monotonic() + _PREDICT_HOT_S
         return served
 
     def _predict_reply(self, q) -> RewardPredictReply:
@@ -181,7 +190,7 @@ class RewardService:
             if not req.obs.dtype:
                 raise ValueError(f"request has no obs: send obs [B, {self.model.obs_dim}]")
             obs, act = V.check_predict_request(req, key, self.cfg.max_predict_rows)
-            members, mean, std = self.model.predict(obs, act)
+            members, mean, std = self.model.predict(obs, act)   # numpy in: CPU tensors out
         except MessageError as exc:
             self.bus.refusals.refuse(exc, key)
             reply.error = str(exc)
@@ -358,9 +367,9 @@ class RewardService:
 
     def _score(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """Raw member returns [K, n] of segments obs [n, H, ...], act [n, H, ...]."""
-        x = self.model.inputs(obs, act, lead=2)
+        x = self.model.inputs(obs, act, lead=2).to(self.device)
         with torch.no_grad():
-            return self.model.segment_returns(x).numpy()
+            return self.model.segment_returns(x).cpu().numpy()
 
     def _warm_cache(self) -> None:
         """Score a few unscored pool segments, so an acquisition finds their returns cached."""

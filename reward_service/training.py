@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pbrl import devices
 from pbrl.reward_nets import RewardEnsemble, flat_inputs
 from pbrl.schema import PreferenceQuery, unpack
 from pbrl.state_entropy import StateEntropyReward
@@ -207,7 +208,7 @@ def crop_pairs(left, right, lengths: np.ndarray, left_starts: np.ndarray, right_
 
     left/right: [N, H, D] numpy arrays or torch tensors. Returns (left_c, right_c, mask): the crops
     [N, L, D] (L = the longest crop; steps past a crop's own length are zeros) and mask [N, L] bool,
-    True on a crop's steps, of the same kind as the inputs."""
+    True on a crop's steps, of the same kind as the inputs (and on their device)."""
     lengths = np.asarray(lengths, np.int64)
     n, horizon = left.shape[0], left.shape[1]
     width = int(lengths.max()) if n else 0
@@ -218,12 +219,13 @@ def crop_pairs(left, right, lengths: np.ndarray, left_starts: np.ndarray, right_
     for x, starts in ((left, left_starts), (right, right_starts)):
         at = np.minimum(np.asarray(starts, np.int64)[:, None] + steps[None, :], horizon - 1)
         if isinstance(x, torch.Tensor):
-            out.append(x[torch.from_numpy(rows), torch.from_numpy(at)]
-                       * torch.from_numpy(mask)[..., None].to(x.dtype))
+            on = x.device
+            out.append(x[torch.from_numpy(rows).to(on), torch.from_numpy(at).to(on)]
+                       * torch.from_numpy(mask).to(on)[..., None].to(x.dtype))
         else:
             out.append(x[rows, at] * mask[..., None].astype(x.dtype))
     if isinstance(left, torch.Tensor):
-        mask = torch.from_numpy(mask)
+        mask = torch.from_numpy(mask).to(left.device)
     return out[0], out[1], mask
 
 
@@ -280,7 +282,7 @@ def _ensemble_logits(model: RewardEnsemble, left: torch.Tensor, right: torch.Ten
     """R_k(left) - R_k(right) [K, n] of full segments, in blocks of 256 pairs, without gradients."""
     with torch.no_grad():
         if len(left) == 0:
-            return torch.zeros(model.members, 0)
+            return torch.zeros(model.members, 0, device=model.device)
         return torch.cat([preference_logits(model, left[i:i + 256], right[i:i + 256])
                           for i in range(0, len(left), 256)], dim=1)
 
@@ -309,9 +311,9 @@ class _Surf:
     """SURF's pseudo-labelled pairs of unlabelled segments, drawn afresh with every minibatch."""
 
     def __init__(self, cfg: RewardServiceConfig, segments: np.ndarray, returns: np.ndarray | None,
-                 rng: np.random.Generator):
+                 rng: np.random.Generator, device: torch.device | None = None):
         self.cfg = cfg
-        self.x = torch.from_numpy(np.ascontiguousarray(segments, np.float32))
+        self.x = torch.from_numpy(np.ascontiguousarray(segments, np.float32)).to(device)
         self.returns = None if returns is None else np.asarray(returns, np.float64)
         # its own stream, so that the labelled minibatches and crops are drawn as without SURF
         self.rng = rng.spawn(1)[0]
@@ -324,19 +326,20 @@ class _Surf:
         m = cfg.surf_ratio * labelled
         a = self.rng.integers(0, n, m)
         b = (a + self.rng.integers(1, n, m)) % n           # two distinct segments
-        left, right = self.x[a], self.x[b]
+        on = self.x.device
+        left, right = self.x[torch.from_numpy(a).to(on)], self.x[torch.from_numpy(b).to(on)]
         y, _, used = pseudo_labels(net, left, right, cfg.surf_tau)
         self.drawn += m
         k = int(used.sum())
         if not k:
             return None
         self.used += k
-        keep = used.numpy()
+        keep = used.cpu().numpy()
         if self.returns is not None:                         # the audit: never a training signal
             ra, rb = self.returns[a[keep]], self.returns[b[keep]]
             decided = ra != rb
             self.audited += int(decided.sum())
-            self.agreed += int(((y.numpy()[keep] > 0.5) == (ra > rb))[decided].sum())
+            self.agreed += int(((y.cpu().numpy()[keep] > 0.5) == (ra > rb))[decided].sum())
         left, right, y = left[used], right[used], y[used]
         if cfg.crop_max:
             crops = draw_crops(k, left.shape[1], cfg.crop_min, cfg.crop_max, self.rng)
@@ -382,8 +385,8 @@ class _Rime:
         flip = (kl > c.rime_tau_upper) & (y != 0.5) & (not warming)
         trust = (kl < self.lower) & ~flip
         status = np.full(len(y), DROPPED, np.int8)
-        status[trust.numpy()] = TRUSTED
-        status[flip.numpy()] = FLIPPED
+        status[trust.cpu().numpy()] = TRUSTED
+        status[flip.cpu().numpy()] = FLIPPED
         if trust.any():
             trusted = kl[trust]
             self.rho += (trusted.max().item() - self.rho) * self.RATE
@@ -406,7 +409,11 @@ def fit(model: RewardEnsemble, data: PairData, cfg: RewardServiceConfig, rng: np
     SURF (``cfg.surf``; ``train_loss`` leaves its term out), ``unlabelled_return`` [U] (their env
     returns) only its audit; RIME (``cfg.rime``) selects the labels of each epoch. With ``warm``
     the model is first warm-started (:func:`warm_start`, not counted in ``seconds``) and the fit
-    fine-tunes the result, whatever ``retrain`` says."""
+    fine-tunes the result, whatever ``retrain`` says.
+
+    The fit runs on ``cfg.device`` (pbrl.devices: auto is CUDA where torch sees it): the labelled
+    pairs go there once, and the fitted model is left there."""
+    device = devices.resolve(cfg.device, "reward_service.device")
     warmed = None
     if warm is not None:
         model, warmed = warm_start(model, warm, cfg, rng)
@@ -420,26 +427,26 @@ def fit(model: RewardEnsemble, data: PairData, cfg: RewardServiceConfig, rng: np
     if cfg.early_stopping_patience:
         chosen = early_stopping_split(data, train, cfg.early_stopping_fraction)
         train, stop = train[~chosen], train[chosen]
-    left = torch.from_numpy(data.left)
-    right = torch.from_numpy(data.right)
-    y = torch.from_numpy(data.y.astype(np.float32))
+    left = torch.from_numpy(data.left).to(device)
+    right = torch.from_numpy(data.right).to(device)
+    y = torch.from_numpy(data.y.astype(np.float32)).to(device)
     tl, tr, ty = left[train], right[train], y[train]
     sl, sr, sy = left[stop], right[stop], y[stop]
     hl, hr, hy = left[held], right[held], y[held]
 
     if cfg.retrain == "scratch":
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        net = model.fresh(generator=gen)
+        net = model.fresh(generator=gen).to(device)   # initialised on the CPU: the same on any device
         net.set_input_normaliser(torch.cat([tl, tr]).reshape(-1, net.input_dim))
     else:
-        net = copy.deepcopy(model)
+        net = copy.deepcopy(model).to(device)
     K, n = net.members, len(train)
     resample = rng.integers(0, n, (K, n)) if cfg.bootstrap else np.tile(np.arange(n), (K, 1))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     crop = cfg.crop_max > 0
     surf = None
     if cfg.surf and cfg.surf_ratio and unlabelled is not None and len(unlabelled) >= 2:
-        surf = _Surf(cfg, unlabelled, unlabelled_return, rng)
+        surf = _Surf(cfg, unlabelled, unlabelled_return, rng, device)
     rime = _Rime(cfg) if cfg.rime else None
     target, weight, status = ty, None, None
 
@@ -451,13 +458,14 @@ def fit(model: RewardEnsemble, data: PairData, cfg: RewardServiceConfig, rng: np
     for epoch in range(1, cfg.epochs + 1):
         if rime is not None:
             status = rime.select(net, tl, tr, ty, epoch)
-            code = torch.from_numpy(status)
+            code = torch.from_numpy(status).to(device)
             target = torch.where(code == FLIPPED, 1 - ty, ty)
             weight = (code != DROPPED).to(torch.float32)
         order = np.take_along_axis(resample, np.argsort(rng.random((K, n)), axis=1), axis=1)
-        total = 0.0
+        order = torch.from_numpy(order).to(device)
+        total = torch.zeros((), dtype=torch.float64, device=device)   # read once an epoch: no sync per step
         for start in range(0, n, cfg.minibatch_size):
-            idx = torch.from_numpy(order[:, start:start + cfg.minibatch_size])
+            idx = order[:, start:start + cfg.minibatch_size]
             if crop:
                 logits = preference_logits(net, *_cropped(tl[idx], tr[idx], cfg, rng))  # [K, b]
             else:
@@ -468,13 +476,13 @@ def fit(model: RewardEnsemble, data: PairData, cfg: RewardServiceConfig, rng: np
             else:                                  # the epoch's kept labels only
                 w = weight[idx]
                 loss = ((per * w).sum(1) / w.sum(1).clamp_min(1.0)).sum()
-            total += loss.item() * idx.shape[1]
+            total += loss.detach().to(torch.float64) * idx.shape[1]
             if surf is not None and (extra := surf.loss(net, idx.shape[1])) is not None:
                 loss = loss + extra
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-        train_loss = total / (n * K)
+        train_loss = total.item() / (n * K)
         if cfg.early_stopping_patience and len(stop):
             acc, sloss = _evaluate(net, sl, sr, sy, cfg.error_model_rate)
             score = (acc if not math.isnan(acc) else -math.inf, sloss)
@@ -572,13 +580,15 @@ def warm_start(model: RewardEnsemble, data: WarmStartData, cfg: RewardServiceCon
     member's raw r̂ regressed (mean squared error, Adam at ``cfg.lr``) on :func:`intrinsic_reward`
     for ``cfg.rime_warm_start_steps`` steps of WARM_START_BATCH random steps (a draw per member)."""
     target = intrinsic_reward(data.states, data.refs, cfg.rime_warm_start_k).astype(np.float32)
-    x, t = torch.from_numpy(np.ascontiguousarray(data.inputs, np.float32)), torch.from_numpy(target)
-    net = copy.deepcopy(model)
+    device = devices.resolve(cfg.device, "reward_service.device")
+    x = torch.from_numpy(np.ascontiguousarray(data.inputs, np.float32)).to(device)
+    t = torch.from_numpy(target).to(device)
+    net = copy.deepcopy(model).to(device)
     net.set_input_normaliser(x)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     size = min(WARM_START_BATCH, len(x))
     for _ in range(cfg.rime_warm_start_steps):
-        idx = torch.from_numpy(rng.integers(0, len(x), (net.members, size)))
+        idx = torch.from_numpy(rng.integers(0, len(x), (net.members, size))).to(device)
         loss = ((net.raw(x[idx]) - t[idx]) ** 2).mean(1).sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -586,7 +596,7 @@ def warm_start(model: RewardEnsemble, data: WarmStartData, cfg: RewardServiceCon
     with torch.no_grad():
         predicted = net.raw(x)
     mse = ((predicted - t) ** 2).mean().item()
-    return net, WarmStart(cfg.rime_warm_start_steps, mse, agreement(predicted.mean(0).numpy(), target))
+    return net, WarmStart(cfg.rime_warm_start_steps, mse, agreement(predicted.mean(0).cpu().numpy(), target))
 
 
 @dataclass
@@ -634,10 +644,10 @@ class BackgroundFit:
         try:
             result = fit(template, data, self.cfg, np.random.default_rng(seed), unlabelled,
                          unlabelled_return, warm)
-            inputs = torch.from_numpy(recent_inputs)
+            inputs = torch.from_numpy(recent_inputs).to(result.model.device)
             set_output_normaliser(result.model, inputs)
             with torch.no_grad():
-                predicted = result.model.raw(inputs).mean(0).numpy()
+                predicted = result.model.raw(inputs).mean(0).cpu().numpy()
             self._results.put(Refit(result, agreement(predicted, env_reward), labels_seen))
         except Exception as exc:  # handed to the service's thread, which decides what to do
             self._results.put(exc)

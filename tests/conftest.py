@@ -107,7 +107,7 @@ TINY = ["--env", "Pendulum-v1", "--steps", "7000", "--budget", "100",
 
 
 def random_return(env_id: str, episodes: int = 3) -> float:
-    """A random policy's mean return on the learner's evaluation seeds (episode i reset with seed
+    """A random policy's mean return on the evaluator's seeds (episode i reset with seed
     10,000 + i, actions drawn from the action space seeded with 10,000), written out here."""
     import gymnasium as gym
 

@@ -141,6 +141,40 @@ def test_relabeling_with_a_mistake_teacher_changes_about_epsilon_of_the_labels(l
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.parametrize("device", ["cpu", "auto"])
+def test_offline_refit_and_policy_training_run_on_cpu_and_auto(logged_run, device):
+    import torch
+
+    from learner.offline import OfflinePolicyConfig, train
+    from reward_service.offline import refit, service_config
+
+    if device == "auto" and torch.cuda.is_available():
+        pytest.skip("auto is CUDA on this machine")
+    cfg = service_config(str(logged_run), {"epochs": 2}, device)
+    assert cfg.device == device
+    fitted = refit(str(logged_run), cfg)
+    assert fitted.model.device.type == "cpu" and 0 <= fitted.heldout_accuracy <= 1
+    result = train(str(logged_run), OfflinePolicyConfig(updates=20, eval_episodes=1, device=device), fitted.model)
+    assert all(p.device.type == "cpu" for p in result["policy"].parameters())
+    assert np.isfinite(result["eval_return"])
+    done = pbrl("offline", "reward", str(logged_run), "--device", device, "--set", "epochs=2")
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+@pytest.mark.parametrize("command", ["reward", "policy"])
+def test_offline_commands_refuse_a_device_they_cannot_use_before_reading_the_log(tmp_path, command):
+    import torch
+
+    missing = str(tmp_path / "no-such-log.mcap")   # the device is refused first
+    done = pbrl("offline", command, missing, "--device", "gpu", timeout=60)
+    assert done.returncode == 2 and "'gpu' must be auto, cpu, cuda or cuda:N" in done.stderr, done.stderr
+    if not torch.cuda.is_available():
+        done = pbrl("offline", command, missing, "--device", "cuda", timeout=60)
+        assert done.returncode == 2, done.stderr
+        assert "--device 'cuda': torch sees no CUDA device on this machine" in done.stderr, done.stderr
+
+
+@pytest.mark.timeout(600)
 def test_offline_iql_on_the_logged_transitions_beats_a_random_policy(logged_run):
     done = pbrl("offline", "policy", str(logged_run), "--algo", "iql", "--updates", "6000",
                 "--set", "hidden=[128,128]", timeout=560)
@@ -165,9 +199,10 @@ def test_tensorboard_scalars_from_a_log(logged_run, tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     scalars = tensorboard_scalars(tmp_path / "tb")
     with LogReader(logged_run) as log:
-        evals = [m.msg for m in log.messages(["metrics/learner"]) if "eval_return" in m.msg.values]
-    assert [v for _, v in scalars["learner/eval_return"]] == pytest.approx([m.values["eval_return"] for m in evals])
-    assert [s for s, _ in scalars["learner/eval_return"]] == [m.step for m in evals]
+        evals = [m.msg for m in log.messages(["metrics/evaluator"]) if "eval_return" in m.msg.values]
+    assert evals
+    assert [v for _, v in scalars["evaluator/eval_return"]] == pytest.approx([m.values["eval_return"] for m in evals])
+    assert [s for s, _ in scalars["evaluator/eval_return"]] == [m.step for m in evals]
 
 
 def test_a_truncated_log_is_refused_with_a_pointer_to_recover(logged_run, tmp_path):

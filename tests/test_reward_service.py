@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -259,3 +261,19 @@ def test_an_unknown_setting_stops_the_service_with_its_name(procs, run_id, tmp_p
     proc = procs.pbrl("reward-service", "--run", run_id, "--state-dir", str(tmp_path), "--set", "ensemble=5")
     assert procs.wait(proc, 45) == 2
     assert "unknown key(s) ensemble in reward_service" in procs.output(proc)
+
+
+@pytest.mark.timeout(300)
+def test_the_benchmark_runs_at_its_quick_size_and_writes_its_figures(tmp_path):
+    from conftest import REPO
+
+    out = tmp_path / "bench.json"
+    done = subprocess.run([sys.executable, "bench/reward_service.py", "--quick", "--device", "cpu", "--json", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=280)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    assert figures["device"] == "cpu" and figures["quick"] is True
+    for key in ("predict_median_ms", "predict_bare_forward_median_ms", "predict_vs_bare", "acquisition_bald_cold_ms",
+                "train_update_s"):
+        assert figures[key] > 0, key
+        assert key in done.stdout
