@@ -22,7 +22,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import CQLLoss, IQLLoss, SoftUpdate
 
-from learner.learner import evaluate
+from learner.evaluator import evaluate
 from learner.rewards import label_with
 from learner.sac import build_qvalue
 from learner.transitions import chunk_to_transitions
