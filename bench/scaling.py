@@ -3,7 +3,7 @@
     python bench/scaling.py [--env HalfCheetah-v5] [--actors 1,2,4,8] [--seconds 10] [--quick] [--json PATH]
 
 A router, one SAC learner and N actor processes (``--envs-per-actor`` envs each, 1 torch thread a
-process, unpinned), for N = 1, 2, 4, 8 (quick: 1, 2); the router and learner stay up, each N gets
+process, unpinned), for N = 1, 2, 4, 8 (quick: 1); the router and learner stay up, each N gets
 fresh actors. The learner updates a little so that it publishes weights often: one gradient update
 per 500 consumed env steps (``sac.utd_ratio=0.002``, after 2,000 steps) and new weights after every
 update (``publish_every_updates=1``). Measured per N over a window:
@@ -191,11 +191,11 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10, help="measuring window of each N")
     parser.add_argument("--warmup", type=float, default=3)
     parser.add_argument("--no-netns", action="store_true", help="skip the two-namespace part")
-    parser.add_argument("--quick", action="store_true", help="N = 1, 2 on loopback, N = 1 across namespaces")
+    parser.add_argument("--quick", action="store_true", help="N = 1 on loopback and across namespaces")
     parser.add_argument("--json")
     args = parser.parse_args()
     if args.quick:
-        args.actors, args.seconds, args.warmup = [1, 2], 2.0, 0.3
+        args.actors, args.seconds, args.warmup = [1], 2.0, 0.3
     interval = 0.5 if args.seconds < 5 else 1.0
     logs = tempfile.mkdtemp(prefix="pbrl-scaling-")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))

@@ -36,8 +36,10 @@ ROLES = {
     "learner": Role("learner", start_order=3, stop_order=1, waits_alive=True, final=True,
                     section="learner", config_class="learner.config:LearnerConfig"),
     # reads the learner's section (learner.config.EvaluatorConfig: env, seed, reward, eval_every_steps,
-    # eval_episodes); exits after the learner's final policy: the run ends when both have finished
-    "evaluator": Role("evaluator", start_order=3, stop_order=1, waits_alive=True, final=True),
+    # eval_episodes); exits after the learner's final policy: the run ends when both have finished.
+    # It starts before the learner, so it has subscribed before the actors (which wait for the
+    # learner) take a step: the first policy it evaluates is the untrained one.
+    "evaluator": Role("evaluator", start_order=2, stop_order=1, final=True),
     "labeler": Role("labeler", start_order=4, stop_order=0,
                     section="labeler", config_class="labeler.config:LabelerConfig"),
     "actor": Role("actor", start_order=5, stop_order=0,

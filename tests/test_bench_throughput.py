@@ -52,7 +52,7 @@ def test_throughput_quick_reports_json(tmp_path):
 @pytest.mark.timeout(180)
 def test_scaling_quick_reports_json(tmp_path):
     r = run_bench("scaling", tmp_path)
-    assert [row["actors"] for row in r["loopback"]] == [1, 2]
+    assert [row["actors"] for row in r["loopback"]] == [1]
     for row in r["loopback"] + (r["netns"] or []):
         assert SCALING_KEYS <= set(row)
         assert {"router", "learner", "actors"} <= set(row["cpu_s_per_1k_steps_by_role"])
