@@ -175,8 +175,12 @@ class SAC:
             {"params": list(self.policy.parameters()), "lr": cfg.lr},
             {"params": self.critics.params(), "lr": cfg.lr},
             {"params": [self.log_alpha], "lr": cfg.alpha_lr}], **fused)
-        self._losses = sac_losses
-        self._step = self._compiled_step() if cfg.compile else self._train_step
+        # with sac.compile the losses (forward and backward, one graph each) are compiled; the
+        # optimizer step and the Polyak average are single fused/foreach kernels already. CUDA
+        # graphs on a GPU.
+        self._losses = (torch.compile(sac_losses, fullgraph=True,
+                                      mode="reduce-overhead" if self.device.type == "cuda" else None)
+                        if cfg.compile else sac_losses)
         generator = torch.Generator().manual_seed(seed)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.noise_generator = torch.Generator(self.device).manual_seed(seed + 2)
@@ -207,13 +211,6 @@ class SAC:
         with torch.no_grad():
             torch._foreach_lerp_(self.target, self.critics.params(), self.cfg.tau)
         return out
-
-    def _compiled_step(self):
-        # the losses (forward and backward, one graph each) compiled; the optimizer step and the
-        # Polyak average are single fused/foreach kernels already. CUDA graphs on a GPU.
-        mode = "reduce-overhead" if self.device.type == "cuda" else None
-        self._losses = torch.compile(sac_losses, mode=mode, fullgraph=True)
-        return self._train_step
 
     @classmethod
     def build(cls, env: gym.Env, cfg: LearnerConfig) -> "SAC":
@@ -304,7 +301,7 @@ class SAC:
                 extra["unsup/active"] = 0.0
         noise = torch.randn((2 * batch.shape[0], self.spec.act_dim), device=self.device,
                             generator=self.noise_generator)
-        out = self._step(batch["observation"], batch["action"], batch["next", "reward"].reshape(-1),
+        out = self._train_step(batch["observation"], batch["action"], batch["next", "reward"].reshape(-1),
                          batch["next", "observation"],
                          batch["next", "terminated"].reshape(-1).to(torch.float32), noise)
         self.updates += 1
