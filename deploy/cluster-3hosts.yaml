@@ -3,10 +3,12 @@
 #   worker  10.0.0.2  four actors
 #   laptop  10.0.0.3  a person's labeling page (open http://10.0.0.3:8000/ on the laptop)
 # Every host needs this checkout at `workdir` with pbrl installed in `python`'s environment, and
-# ssh from the launching host without a password prompt (BatchMode). For a network you do not
-# control, run zenoh over TLS: see deploy/TLS.md.
+# ssh from the launching host without a password prompt (BatchMode). The run is private by default:
+# pbrl launch makes a run CA and a certificate per role in runs/<run>/certs, sends each host its own
+# keys, and the router admits only those certificates and lets each role do only what it may
+# (deploy/SECURITY.md). `insecure: true` runs over plain TCP without either.
 run: ""
-connect: tcp/10.0.0.1:7447
+connect: tls/10.0.0.1:7447
 config: deploy/run.yaml          # relative to each host's workdir
 hosts:
   head:
@@ -14,7 +16,7 @@ hosts:
     workdir: pbrl
     python: .venv/bin/python
     roles:
-      - {role: router, args: [--listen, tcp/0.0.0.0:7447]}
+      - {role: router, args: [--listen, tls/0.0.0.0:7447]}
       - {role: recorder, args: [--out, "runs/{run}/log.mcap"]}
       - {role: reward-service, args: [--state-dir, "runs/{run}/state"]}
       - {role: learner}
@@ -33,5 +35,6 @@ hosts:
     workdir: pbrl
     python: .venv/bin/python
     roles:
-      # binding off loopback prints a token (in runs/<run>/logs/labeler-human.log) the page asks for
+      # off loopback the page is HTTPS, with a certificate of the run CA naming 10.0.0.3; the token
+      # the page asks for is in labeler-human.token (mode 0600) in the laptop's workdir
       - {role: labeler, id: labeler-human, args: [--teacher, human, --host, 0.0.0.0, --port, "8000"]}

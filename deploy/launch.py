@@ -5,7 +5,9 @@
 A cluster file (see deploy/cluster-1host.yaml and deploy/cluster-3hosts.yaml):
 
     run: ""                          # run id; "" = launch-<date>-<time>
-    connect: tcp/10.0.0.1:7447       # the router every role connects to
+    connect: tls/10.0.0.1:7447       # the router every role connects to
+    certs: runs/{run}/certs          # the run's certificates, on each host under its workdir
+    insecure: false                  # true: plain tcp/, no certificates, no access control
     monitor_connect: ""              # where this command reaches the router ("" = connect)
     config: deploy/run.yaml          # role settings (--config) as seen from each host's workdir
     hosts:
@@ -14,7 +16,7 @@ A cluster file (see deploy/cluster-1host.yaml and deploy/cluster-3hosts.yaml):
         workdir: pbrl                # remote: the checkout to run in
         python: .venv/bin/python     # remote: the interpreter that has pbrl installed
         roles:
-          - {role: router, args: [--listen, tcp/0.0.0.0:7447]}
+          - {role: router, args: [--listen, tls/0.0.0.0:7447]}
           - {role: recorder}         # writes runs/<run>/log.mcap on its host
           - {role: reward-service}
           - {role: learner, args: [--total-env-steps, "100000"]}
@@ -24,19 +26,30 @@ Every role but the router gets ``--run RUN --connect ENDPOINT --id ID`` (and ``-
 in an argument becomes the run id. A role that dies is restarted with backoff; the learner's
 exit (status 0) ends the run; Ctrl-C stops every role in order, the recorder after the others.
 Each role's output goes to <out>/logs/<id>.log and the metrics to <out>/tensorboard/.
+
+Unless the file says ``insecure: true``, the run is private to its members (deploy/SECURITY.md):
+this command makes a run CA and one certificate per role and id in ``certs`` (pbrl.certs), sends
+each host the CA certificate and its own roles' keys (never the CA key) over the host's prefix
+(ssh), starts the router with ``--acl`` (the access control of pbrl.acl) and every role with
+``--certs``, so each joins over mutual TLS as ROLE/ID and may do only what its role may.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import shlex
+import subprocess
 import sys
+import tarfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from deploy.roles import ROLES
 from deploy.status import run_supervised
-from deploy.supervisor import Child, Supervision, Supervisor
+from deploy.supervisor import Child, Supervision, Supervisor, on_host
+from pbrl import certs as C
 from pbrl.bus import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml
 
@@ -64,10 +77,15 @@ class HostEntry:
 @dataclass
 class ClusterConfig(Supervision):
     run: str = ""
-    connect: str = "tcp/127.0.0.1:7447"
+    connect: str = "tls/127.0.0.1:7447"
     monitor_connect: str = ""
     config: str = ""
     hosts: dict = field(default_factory=dict)   # host name -> HostEntry keys
+    certs: str = "runs/{run}/certs"   # the run's certificates, on every host (relative: to its workdir)
+    insecure: bool = False            # plain TCP: no certificates, no access control
+
+    def certs_dir(self) -> str:
+        return self.certs.replace("{run}", self.run)
 
 
 def load_cluster(path: str, run: str | None = None) -> tuple[ClusterConfig, list[Child]]:
@@ -103,6 +121,12 @@ def children(cluster: ClusterConfig, where: str) -> list[Child]:
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise ConfigError(f"{where}: role ids {', '.join(duplicates)} appear twice: give each an id:")
+    if not cluster.insecure:
+        for endpoint in filter(None, (cluster.connect, cluster.monitor_connect)):
+            if not endpoint.startswith("tls/"):
+                raise ConfigError(f"{where}: {endpoint} is not a TLS endpoint: connect over "
+                                  "tls/HOST:PORT (and give the router --listen tls/...), or say "
+                                  "insecure: true to run without certificates and access control")
     if not any(k.final for k in kids):
         raise ConfigError(f"{where}: no role ends the run: add a learner (or mark a role final: true)")
     kids.sort(key=lambda k: ROLES[k.role].start_order)
@@ -114,10 +138,13 @@ def _child(cluster: ClusterConfig, host_name: str, host: HostEntry, prefix: list
     args = [str(a).replace("{run}", cluster.run) for a in entry.args]
     role = ROLES[entry.role]
     command = role.command
+    secure = [] if cluster.insecure else ["--certs", cluster.certs_dir()]
     if entry.role == "router":
         argv = [command, *args]
+        if not cluster.insecure:
+            argv += ["--acl", cluster.certs_dir(), "--run", cluster.run, "--id", name]
     else:
-        argv = [command, "--run", cluster.run, "--connect", cluster.connect]
+        argv = [command, "--run", cluster.run, "--connect", cluster.connect, *secure]
         if entry.role == "recorder":
             if "--out" not in args:
                 argv += ["--out", f"runs/{cluster.run}/log.mcap"]
@@ -144,12 +171,83 @@ def supervise_cluster(cluster: ClusterConfig, kids: list[Child], out: Path, open
     return run_supervised(sup, open_bus, out / "tensorboard", cluster.start_timeout_s, total_steps)
 
 
+SUPERVISOR_ID = "launch"
+
+
+def _host_of(endpoint: str) -> str:
+    """tls/10.0.0.1:7447 -> 10.0.0.1; tls/[::1]:7447 -> ::1"""
+    address = endpoint.split("/", 1)[1].rsplit(":", 1)[0]
+    return address.strip("[]")
+
+
+def issue_certs(cluster: ClusterConfig, kids: list[Child]) -> Path:
+    """The run's CA and a certificate for every child and this command's supervisor, in the
+    cluster's certs folder as seen from here; the router's names the hosts it is dialled by."""
+    here = Path(cluster.certs_dir())
+    C.init(here)
+    router_names = sorted({_host_of(e) for e in (cluster.connect, cluster.monitor_connect) if e})
+    for kid in kids:
+        if kid.role not in C.ROLES:
+            raise ConfigError(f"{kid.name}: role {kid.role!r} has no certificate role; "
+                              "give it one of " + ", ".join(C.ROLES) + " or say insecure: true")
+        C.issue(here, kid.role, kid.name, router_names if kid.role == "router" else _page_names(kid))
+    C.issue(here, "supervisor", SUPERVISOR_ID)
+    return here
+
+
+def _page_names(kid: Child) -> list[str]:
+    """The names a labeler's page is opened by off loopback (its certificate serves it over
+    HTTPS): the --host it binds, or for a wildcard bind the address its host is reached by."""
+    if kid.role != "labeler" or "--host" not in kid.argv:
+        return []
+    host = kid.argv[kid.argv.index("--host") + 1]
+    if host in ("0.0.0.0", "::", ""):
+        if kid.prefix and Path(kid.prefix[0]).name == "ssh":
+            return [kid.prefix[-1].rpartition("@")[2]]
+        return []
+    return [] if host in ("127.0.0.1", "localhost", "::1") else [host]
+
+
+def ship_certs(cluster: ClusterConfig, kids: list[Child], here: Path) -> None:
+    """Send each host what its roles need of the certs folder: the CA certificate, their own
+    certificates and keys, and (the router's host) every certificate, whose names the access
+    control is made from. The CA key stays here. A host without a prefix or workdir shares it."""
+    hosts: dict[str, list[Child]] = {}
+    for kid in kids:
+        hosts.setdefault(kid.host, []).append(kid)
+    for host, members in hosts.items():
+        first = members[0]
+        if not first.prefix and not first.workdir:
+            continue
+        files = {"ca.pem": here / "ca.pem"}
+        for kid in members:
+            for path in C.cert_paths(here, kid.role, kid.name):
+                files[str(path.relative_to(here))] = path
+            if kid.role == "router":
+                for path in here.glob("*/*.pem"):
+                    if not path.name.endswith("-key.pem"):
+                        files[str(path.relative_to(here))] = path
+        buf = io.BytesIO()
+        with tarfile.open(fileobj=buf, mode="w") as tar:
+            for name, path in sorted(files.items()):
+                tar.add(path, arcname=name)
+        target = cluster.certs_dir()
+        script = (f"{'cd ' + shlex.quote(first.workdir) + ' && ' if first.workdir else ''}umask 077 && "
+                  f"mkdir -p {shlex.quote(target)} && tar -xf - -C {shlex.quote(target)}")
+        done = subprocess.run(on_host(first.prefix, script) if first.prefix else ["sh", "-c", script],
+                              input=buf.getvalue(), capture_output=True, timeout=60)
+        if done.returncode != 0:
+            raise RuntimeError(f"cannot send the certificates to host {host}: "
+                               f"{done.stderr.decode(errors='replace').strip()[-500:]}")
+
+
 def _open_bus(cluster: ClusterConfig) -> Bus:
     endpoint = cluster.monitor_connect or cluster.connect
+    cfg = BusConfig(connect=[endpoint], certs="" if cluster.insecure else cluster.certs_dir())
     deadline = time.monotonic() + cluster.start_timeout_s
     while True:
         try:
-            return Bus(BusConfig(connect=[endpoint]), cluster.run, "supervisor", "launch")
+            return Bus(cfg, cluster.run, "supervisor", SUPERVISOR_ID)
         except Exception as exc:  # zenoh raises ZError while the router is not up yet
             if time.monotonic() > deadline:
                 raise RuntimeError(f"cannot reach the router at {endpoint}: {exc}") from None
@@ -167,6 +265,10 @@ def main(argv: list[str] | None = None) -> int:
     cluster, kids = load_cluster(args.cluster, args.run)
     out = Path(args.out) if args.out else Path("runs") / cluster.run
     print(f"pbrl launch: run {cluster.run}: " + ", ".join(f"{k.name}@{k.host}" for k in kids), flush=True)
+    if cluster.insecure:
+        print("pbrl launch: insecure: true: no certificates, no access control", flush=True)
+    else:
+        ship_certs(cluster, kids, issue_certs(cluster, kids))
     outcome, summary = supervise_cluster(cluster, kids, out, lambda: _open_bus(cluster))
     print(f"\nrun {cluster.run}: {outcome}")
     for key in ("env_steps", "labels", "heldout_accuracy", "eval_return"):

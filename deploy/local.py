@@ -8,7 +8,9 @@
     pbrl local --reward untrained                    # the zero-label control
     pbrl local --config run.yaml --set learner.sac.lr=1e-3 --set reward_service.acquisition=bald
 
-Starts a router on a free loopback port, the recorder, the reward service, the learner, the
+Starts a router on a unix socket in the run folder (runs/<run>/bus, the folder mode 0700: no other
+user of the host can join the run; ``local.port`` N listens on loopback TCP instead, open to every
+local user), the recorder, the reward service, the learner, the
 labelers and the actors; shows their status until the learner has taken its steps, then stops
 everything in order (the recorder last, so the log is finished and indexed). A role that dies is
 restarted (``local.max_restarts`` times, with backoff); Ctrl-C stops the run cleanly.
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import sys
 import time
@@ -44,7 +47,10 @@ from learner.config import REWARDS
 from pbrl import envs
 from pbrl.bus import Bus
 from pbrl.config import ENV_SPEC, BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
-from pbrl.ports import free_port, wait_for_port
+from pbrl.ports import wait_for_port, wait_for_socket
+
+# a unix socket's path must fit sockaddr_un (108 bytes with its terminating NUL)
+MAX_SOCKET_PATH = 107
 
 
 @dataclass
@@ -63,7 +69,8 @@ class LocalConfig(Supervision):
     actors: int = 1
     envs_per_actor: int = 1
     seed: int = 0
-    port: int = 0                   # the router's loopback port; 0 = a free one
+    port: int = 0                   # 0: a unix socket in the run folder (private to this user);
+                                    # N: loopback TCP port N, which any local user can join
 
     def __post_init__(self):
         self.env = envs.key(self.env)
@@ -190,8 +197,9 @@ def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,
     for entry in roles:
         entry["args"] = [*entry.get("args", []), *role_args.get(entry["role"], [])]
     supervision = {f.name: getattr(local, f.name) for f in fields(Supervision)}
+    # private by the run folder's mode (a unix socket) rather than by certificates
     return ClusterConfig(run=local.run, connect=endpoint, config=str(run_dir / "config.yaml"),
-                         hosts={"local": {"roles": roles}}, **supervision)
+                         hosts={"local": {"roles": roles}}, insecure=True, **supervision)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -265,8 +273,21 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
         raise ConfigError(f"run folder {run_dir} already holds a log: choose another --run "
                           f"(or continue it with pbrl resume {run_dir / 'log.mcap'})")
     (run_dir / "labels").mkdir(parents=True, exist_ok=True)
-    port = local.port or free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    os.chmod(run_dir, 0o700)     # the socket, the config, the logs and the labels are this user's
+    if local.port:
+        endpoint = f"tcp/127.0.0.1:{local.port}"
+        print(f"pbrl local: listening on {endpoint}: any user of this host can join the run "
+              "(leave local.port at 0 for a private unix socket)", flush=True)
+        wait = lambda: wait_for_port(local.port, local.start_timeout_s)  # noqa: E731
+    else:
+        socket_path = (run_dir / "bus").resolve()
+        if len(str(socket_path).encode()) > MAX_SOCKET_PATH:
+            raise ConfigError(f"the run's socket {socket_path} is longer than {MAX_SOCKET_PATH} "
+                              "bytes, the most a unix socket's path may be: use a shorter --runs-dir "
+                              "or --run (or local.port for loopback TCP)")
+        socket_path.unlink(missing_ok=True)      # a socket left by a run that was killed
+        endpoint = f"unixsock-stream/{socket_path}"
+        wait = lambda: wait_for_socket(socket_path, local.start_timeout_s)  # noqa: E731
     resolved = {"mode": "client", "connect": [endpoint], "local": asdict(local), **sections}
     (run_dir / "config.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
 
@@ -284,7 +305,7 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
 
     def open_bus() -> Bus:
         try:
-            wait_for_port(port, local.start_timeout_s)
+            wait()
         except TimeoutError:
             raise RuntimeError(f"the router did not listen on {endpoint}: see {run_dir / 'logs' / 'router.log'}") from None
         return Bus(BusConfig(connect=[endpoint]), local.run, "supervisor", "local")

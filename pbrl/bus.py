@@ -57,8 +57,34 @@ CACHE_SMALL = 512    # labels, acks and issued queries: small, but a round comes
 CACHE_MODELS = 16    # policy weights and reward models
 
 
-def open_session(cfg: BusConfig) -> zenoh.Session:
-    """Open a zenoh session from a BusConfig (multicast scouting off unless asked for)."""
+def tls_settings(cfg: BusConfig, role: str, process_id: str) -> dict:
+    """zenoh's ``transport/link/tls`` keys for ``role``/``process_id``'s own certificate in
+    ``cfg.certs`` (pbrl.certs): mutual TLS, the router's name checked on connect."""
+    from pbrl.certs import ca_path, cert_paths
+
+    cert, key = cert_paths(cfg.certs, role, process_id)
+    for path in (ca_path(cfg.certs), cert, key):
+        if not path.exists():
+            raise ConfigError(f"certs {cfg.certs}: {path} is missing: issue {role}/{process_id}'s "
+                              f"certificate with `pbrl certs issue {cfg.certs} --role {role} "
+                              f"--id {process_id}` (the CA: `pbrl certs init {cfg.certs}`)")
+    if cfg.mode == "peer":
+        raise ConfigError("certs: run in client mode (peers open links to each other that the "
+                          "router's access control never sees)")
+    for endpoint in [*cfg.connect, *cfg.listen]:
+        if not endpoint.startswith("tls/"):
+            raise ConfigError(f"certs: endpoint {endpoint!r} is not TLS: use tls/HOST:PORT")
+    side = "listen" if cfg.mode == "router" else "connect"
+    return {"root_ca_certificate": str(ca_path(cfg.certs).resolve()),
+            f"{side}_certificate": str(cert.resolve()), f"{side}_private_key": str(key.resolve()),
+            "enable_mtls": True, "verify_name_on_connect": True}
+
+
+def open_session(cfg: BusConfig, role: str = "", process_id: str = "",
+                 extra: dict | None = None) -> zenoh.Session:
+    """Open a zenoh session from a BusConfig (multicast scouting off unless asked for), as
+    ``role``/``process_id``'s certificate when ``cfg.certs`` names a certificate folder;
+    ``extra``: more zenoh keys (the router's access control)."""
     if cfg.zenoh_config:
         try:
             conf = zenoh.Config.from_file(cfg.zenoh_config)
@@ -69,6 +95,10 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     for key, value in cfg.to_zenoh_json().items():
         if key.endswith("endpoints") and not value and cfg.zenoh_config:
             continue  # keep the file's endpoints unless flags name some
+        conf.insert_json5(key, json.dumps(value))
+    if cfg.certs:
+        conf.insert_json5("transport/link/tls", json.dumps(tls_settings(cfg, role, process_id)))
+    for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     try:
         return zenoh.open(conf)
@@ -252,7 +282,7 @@ class Bus:
         self.incarnation = new_incarnation()
         self.loopback = loopback
         self.refusals = Refusals()   # what this process refused of the bus's input, by reason
-        self.session = open_session(cfg)
+        self.session = open_session(cfg, role, process_id)
         self._closed = False
         self._reply_seq = 0
         self._status_pub = self.publisher(self.topics.status(role, process_id))

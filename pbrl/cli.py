@@ -16,6 +16,7 @@ from pbrl.config import ConfigError
 # command is an action of the group named by its first word (GROUPS)
 COMMANDS = {
     "router": ("pbrl.router:main", "a zenoh router every other process can connect to"),
+    "certs": ("pbrl.certs:main", "a run CA and per-role certificates (init, issue, list)"),
     "actor": ("actors.main:main", "step environments and publish trajectory chunks"),
     "learner": ("learner.main:main", "train SAC or PPO on the actors' chunks, publish weights"),
     "evaluator": ("learner.evaluator:main", "evaluate the learner's policies as they are published"),

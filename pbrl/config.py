@@ -8,6 +8,8 @@ keys from a YAML file given with ``--config``; flags override the file.
     listen: []
     multicast_scouting: false
     zenoh_config: deploy/tls.json5   # optional: a full zenoh config file, for TLS and the like
+    certs: runs/r1/certs             # optional: the run's certificates (pbrl certs); the process
+                                     # joins over mutual TLS as <role>/<id> (deploy/SECURITY.md)
     max_message_bytes: 67108864      # larger messages are dropped by zenoh and refused by pbrl
 """
 
@@ -40,6 +42,7 @@ class BusConfig:
     listen: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     zenoh_config: str | None = None
+    certs: str = ""   # a pbrl certs folder: TLS with this process's own certificate (ROLE/ID)
     # zenoh drops a message larger than this when it reassembles it (its own default is 1 GiB);
     # a subscriber also refuses a payload over it
     max_message_bytes: int = 64 << 20
@@ -93,6 +96,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable"
     )
+    group.add_argument("--certs", metavar="DIR",
+                       help="the run's certificates (pbrl certs): join over mutual TLS as ROLE/ID")
 
 
 def bus_config_from_args(
@@ -103,7 +108,7 @@ def bus_config_from_args(
     known = {f.name for f in fields(BusConfig)}
     values = dict(defaults or {})
     values.update({k: v for k, v in file_values.items() if k in known})
-    for key in ("mode", "connect", "listen"):
+    for key in ("mode", "connect", "listen", "certs"):
         flag = getattr(args, key, None)
         if flag is not None:
             values[key] = flag

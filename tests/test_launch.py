@@ -77,7 +77,7 @@ def _label_count(state: Path) -> int:
 @pytest.mark.timeout(420)
 def test_run_across_two_hosts_survives_a_link_going_down(procs, tmp_path, two_hosts, run_id):
     port = 17447
-    endpoint = f"tcp/{two_hosts['hub_addr']}:{port}"
+    endpoint = f"tls/{two_hosts['hub_addr']}:{port}"   # per-role certificates and the ACL
     settings = {
         "learner": {"algo": "sac", "env": "Pendulum-v1", "reward": "model", "total_env_steps": 5000,
                     "eval_every_steps": 2500, "eval_episodes": 2, "publish_every_updates": 200,
@@ -89,7 +89,7 @@ def test_run_across_two_hosts_survives_a_link_going_down(procs, tmp_path, two_ho
     (tmp_path / "run.yaml").write_text(yaml.safe_dump(settings))
     cluster = {
         "run": run_id, "connect": endpoint, "config": str(tmp_path / "run.yaml"),
-        "restart_backoff_s": 0.5,
+        "restart_backoff_s": 0.5, "certs": str(tmp_path / "certs"),
         "hosts": {
             "hub": {"roles": [
                 {"role": "router", "args": ["--listen", endpoint]},
@@ -145,11 +145,16 @@ def test_cluster_file_errors_name_the_problem(tmp_path):
         load({"hosts": {"a": {"roles": ["router", "actor"]}}})
     with pytest.raises(ConfigError, match="ssh or exec, not both"):
         load({"hosts": {"a": {"ssh": "u@h", "exec": ["x"], "roles": ["learner"]}}})
-    _, kids = load({"run": "r1", "connect": "tcp/10.0.0.1:7447", "config": "deploy/run.yaml",
+    with pytest.raises(ConfigError, match="not a TLS endpoint.*insecure: true"):
+        load({"connect": "tcp/10.0.0.1:7447", "hosts": {"a": {"roles": ["learner"]}}})
+    _, plain = load({"connect": "tcp/10.0.0.1:7447", "insecure": True, "hosts": {"a": {"roles": ["learner"]}}})
+    assert "--certs" not in plain[0].argv
+    _, kids = load({"run": "r1", "connect": "tls/10.0.0.1:7447", "config": "deploy/run.yaml",
                     "hosts": {"w": {"ssh": "pbrl@10.0.0.2", "workdir": "pbrl", "roles": [
                         "learner", {"role": "recorder", "args": ["--out", "runs/{run}/x.mcap"]}]}}})
     recorder, learner = kids
-    assert recorder.argv == ["record", "--run", "r1", "--connect", "tcp/10.0.0.1:7447",
+    assert recorder.argv == ["record", "--run", "r1", "--connect", "tls/10.0.0.1:7447",
+                             "--certs", "runs/r1/certs",
                              "--run-config", "deploy/run.yaml", "--out", "runs/r1/x.mcap"]
     assert learner.final and learner.command("r1")[:4] == ["ssh", "-o", "BatchMode=yes", "pbrl@10.0.0.2"]
     assert "cd pbrl && exec env" in learner.command("r1")[-1]

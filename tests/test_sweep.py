@@ -108,8 +108,9 @@ def test_a_sweep_runs_every_run_survives_ctrl_c_and_resumes_without_rerunning_fi
 def test_a_sweep_runs_through_pbrl_launch_on_a_cluster_file(procs, tmp_path):
     """One run through pbrl launch on a one-host cluster file: the roles take their settings from
     --set arguments alone, the recorder writes the run folder's log with the run's config."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cluster = write_sweep(tmp_path, {"connect": endpoint, "restart_backoff_s": 0.5, "hosts": {"here": {"roles": [
+    endpoint = f"tls/127.0.0.1:{free_port()}"   # per-role certificates and the router's ACL
+    cluster = write_sweep(tmp_path, {"connect": endpoint, "restart_backoff_s": 0.5,
+                                     "certs": str(tmp_path / "certs" / "{run}"), "hosts": {"here": {"roles": [
         {"role": "router", "args": ["--listen", endpoint]}, {"role": "recorder"}, {"role": "learner"},
         {"role": "evaluator"}, {"role": "actor", "id": "actor-0"}]}}}, "cluster.yaml")
     path = write_sweep(tmp_path, {"name": "c", "base": FAST_BASE, "settings": {"fast": {"learner.sac.lr": 0.001}},
@@ -167,8 +168,8 @@ def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
 
     sweep = SW.sweep_from_dict({"base": FAST_BASE, "grid": {"learner.sac.lr": [0.001]}, "seeds": [0, 1]},
                                "s.yaml", "s")
-    cluster = write_sweep(tmp_path, {"connect": "tcp/10.0.0.1:7447", "config": "deploy/run.yaml", "hosts": {
-        "head": {"roles": [{"role": "router", "args": ["--listen", "tcp/0.0.0.0:7447"]},
+    cluster = write_sweep(tmp_path, {"connect": "tls/10.0.0.1:7447", "config": "deploy/run.yaml", "hosts": {
+        "head": {"roles": [{"role": "router", "args": ["--listen", "tls/0.0.0.0:7447"]},
                            {"role": "recorder", "args": ["--out", "runs/{run}/log.mcap"]}, "learner", "evaluator"]},
         "worker": {"ssh": "pbrl@10.0.0.2", "workdir": "pbrl", "python": ".venv/bin/python", "roles": [
             {"role": "actor", "id": "actor-0", "args": ["--seed", "0"]}, {"role": "actor", "id": "actor-1"}]}}},
@@ -204,7 +205,7 @@ def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
     assert all(a.argv.count("--seed") == 1 for a in actors)
     assert actors[0].command("x")[:4] == ["ssh", "-o", "BatchMode=yes", "pbrl@10.0.0.2"]
     config = yaml.safe_load(launch.files["config.yaml"])
-    assert config["learner"]["sac"]["lr"] == 0.001 and config["connect"] == ["tcp/10.0.0.1:7447"]
+    assert config["learner"]["sac"]["lr"] == 0.001 and config["connect"] == ["tls/10.0.0.1:7447"]
 
     # the recorder must write here; runs in parallel would start the router twice
     remote = write_sweep(tmp_path, {"hosts": {"w": {"ssh": "u@h", "roles": ["recorder", "learner"]}}}, "remote.yaml")
