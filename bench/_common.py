@@ -59,12 +59,16 @@ class Cluster:
     processes elsewhere, ``connect`` gives a role another endpoint of the same router."""
 
     def __init__(self, log_dir: str, endpoint: str | None = None, listen: str | None = None,
-                 router_prefix: Sequence[str] = ()):
-        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+                 router_prefix: Sequence[str] = (), certs: str | None = None):
+        """``certs``: a pbrl certs folder holding every identity the bench will start: the router
+        listens on TLS with the access control of pbrl.acl, each role joins with ``--certs``."""
+        self.certs = certs
+        self.endpoint = endpoint or f"{'tls' if certs else 'tcp'}/127.0.0.1:{free_port()}"
         self.log_dir = log_dir
         self.procs: list[subprocess.Popen] = []
-        self.router = self.start("router", "router", "--listen", listen or self.endpoint, bus=False,
-                                 prefix=router_prefix)
+        acl = ["--acl", certs] if certs else []
+        self.router = self.start("router", "router", "--listen", listen or self.endpoint, *acl,
+                                 bus=False, prefix=router_prefix)
         try:
             self._wait_for_router(30.0)
         except BaseException:
@@ -90,6 +94,8 @@ class Cluster:
               connect: str | None = None) -> subprocess.Popen:
         cmd = [*prefix, sys.executable, "-m", "pbrl.cli", *args] + (
             ["--connect", connect or self.endpoint] if bus else [])
+        if bus and self.certs:
+            cmd += ["--certs", self.certs]
         out = open(os.path.join(self.log_dir, f"{name}.log"), "wb")
         p = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
         self.procs.append(p)

@@ -275,6 +275,22 @@ class Observer:
         return self.rates([(snaps[0], snaps[-1])]) | {"since_ns": snaps[0][1], "until_ns": snaps[-1][1]}
 
 
+def issue_certs(logs: str, configs: list[tuple[int, int]]) -> str:
+    """A run CA and the certificates of every process the phases start (their ids as
+    system_phase names them), for the router's access control."""
+    from pbrl import certs as C
+
+    certdir = os.path.join(logs, "certs")
+    C.init(certdir)
+    C.issue(certdir, "router", "router", ["127.0.0.1"])
+    C.issue(certdir, "learner", "learner")
+    C.issue(certdir, "observer", "bench")
+    for n, e in configs:
+        for i in range(n):
+            C.issue(certdir, "actor", f"a{n}x{e}-{i}")
+    return certdir
+
+
 def learner_args(run: str, env_id: str, interval: float, learning_starts: int = 10**9,
                  extra: tuple[str, ...] = ()) -> list[str]:
     """A SAC learner without evaluations that, by default, consumes and never updates."""
@@ -391,6 +407,9 @@ def main() -> None:
     parser.add_argument("--cpus", type=ints, help="CPUs to pin to (default: this process's)")
     parser.add_argument("--slice", type=float, default=5.0, help="measured seconds of one turn of each side")
     parser.add_argument("--quick", action="store_true", help="N=1, envs 1 and 4, one turn of 1 s each")
+    parser.add_argument("--secure", action="store_true",
+                        help="the system with per-role certificates, TLS and the router's access "
+                             "control (pbrl certs, pbrl router --acl), as pbrl launch runs it")
     parser.add_argument("--json")
     args = parser.parse_args()
     if args.quick:
@@ -406,7 +425,10 @@ def main() -> None:
     run = f"tp{os.getpid()}"
     measured: dict[tuple[int, int], dict] = {}
     try:
-        with Cluster(logs) as cluster, Bus(BusConfig(connect=[cluster.endpoint]), run, "bench", "bench") as bus:
+        certs = issue_certs(logs, configs) if args.secure else None
+        with Cluster(logs, certs=certs) as cluster, \
+                Bus(BusConfig(connect=[cluster.endpoint], certs=certs or ""), run,
+                    "observer" if certs else "bench", "bench") as bus:
             obs = Observer(bus)
             obs.pids["router"] = cluster.router.pid
             obs.pids["learner"] = cluster.start("learner", *learner_args(run, args.env, interval)).pid
@@ -462,7 +484,8 @@ def main() -> None:
         })
     result = {
         "env": args.env, "policy": f"sac {POLICY_HIDDEN}", "torch_threads": 1,
-        "quick": args.quick, "seconds": args.seconds, "slice_s": args.slice, "warmup_s": args.warmup,
+        "quick": args.quick, "secure": args.secure, "seconds": args.seconds, "slice_s": args.slice,
+        "warmup_s": args.warmup,
         "pinning": "every thread of router, learner, actors and bare processes to the first "
                    "min(N, available) CPUs via sched_setaffinity, during warm-up and measuring; "
                    "this bench on the other CPUs where there are any",

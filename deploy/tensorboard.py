@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.run:
         raise ConfigError("pbrl tensorboard: give a log FILE, or --run RUN to follow a live run")
     stop = StopSignal()
-    with Bus(bus_config_from_args(args), args.run, "supervisor", args.id) as bus:
+    # read-only: with --certs it joins as observer/<id> (deploy/SECURITY.md)
+    with Bus(bus_config_from_args(args), args.run, "observer", args.id) as bus:
         monitor = RunMonitor(bus, args.out)
         print(f"writing TensorBoard scalars of run {args.run} to {args.out} until Ctrl-C", flush=True)
         while not stop.wait(0.5):

@@ -39,6 +39,10 @@ class LabelerConfig:
     host: str = "127.0.0.1"
     port: int = 8000
     token: str = ""               # required from every page request when set; generated for non-loopback binds
+    token_file: str = ""          # where the token is written, mode 0600 (default ./<labeler id>.token)
+    tls_cert: str = ""            # the page's HTTPS certificate (PEM); default off loopback: the
+    tls_key: str = ""             # labeler's own one in the bus's certs folder, if it names --host
+    insecure_http: bool = False   # allow plain HTTP off loopback when no certificate is usable
     width: int = 240
     height: int = 240
     shadows: bool = False         # software GL renders shadows ~8x slower
@@ -83,6 +87,12 @@ class LabelerConfig:
             raise bad("jpeg_quality", f"must be 1..95, not {self.jpeg_quality}")
         if not 0 <= self.port <= 65535:
             raise bad("port", f"must be 0..65535 (0: any free port), not {self.port}")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise bad("tls_cert" if self.tls_key else "tls_key",
+                      "must be given with labeler.tls_key / tls_cert: the page's certificate and "
+                      "its private key (--tls-cert FILE --tls-key FILE)")
+        if not isinstance(self.insecure_http, bool):
+            raise bad("insecure_http", f"must be true or false, not {self.insecure_http!r}")
         if len(self.instructions) > MAX_INSTRUCTIONS:
             raise bad("instructions", f"has {len(self.instructions)} characters: at most "
                       f"{MAX_INSTRUCTIONS} (a sentence or two that says what makes a clip better)")
@@ -97,11 +107,25 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def page_url(host: str, port: int) -> str:
+def uses_tls(section: dict) -> bool:
+    """Whether a page with this ``labeler:`` section is served over HTTPS: with a certificate
+    given, or off loopback unless plain HTTP is allowed (labeler.web refuses to start where no
+    certificate is usable and ``insecure_http`` is not set)."""
+    if section.get("tls_cert"):
+        return True
+    return not is_loopback(section["host"]) and not section.get("insecure_http")
+
+
+def default_token_file(labeler_id: str) -> str:
+    return f"{labeler_id}.token"
+
+
+def page_url(host: str, port: int, tls: bool = False) -> str:
     """The address to open the page at when it is bound to ``host``:``port`` (a wildcard bind is
-    opened via loopback)."""
+    opened via loopback); ``tls``: served over HTTPS."""
     shown = {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
-    return f"http://[{shown}]:{port}/" if ":" in shown else f"http://{shown}:{port}/"
+    scheme = "https" if tls else "http"
+    return f"{scheme}://[{shown}]:{port}/" if ":" in shown else f"{scheme}://{shown}:{port}/"
 
 
 def page_notice(section: dict, labeler_id: str, log: Path) -> str:
@@ -110,7 +134,8 @@ def page_notice(section: dict, labeler_id: str, log: Path) -> str:
     host, port, token = section["host"], section["port"], section["token"]
     if not port:
         return f"labeling page ({labeler_id}): on a free port; its URL is printed in {log}"
-    line = f"labeling page ({labeler_id}): {page_url(host, port)}"
-    if not token and not is_loopback(host):
-        line += f" (the page asks for the token printed in {log})"
+    line = f"labeling page ({labeler_id}): {page_url(host, port, uses_tls(section))}"
+    if token or not is_loopback(host):
+        token_file = section.get("token_file") or default_token_file(labeler_id)
+        line += f" (the page asks for the token in {token_file}; see {log})"
     return line

@@ -11,8 +11,11 @@ come from the ``labeler:`` section of --config, then --set, then the flags here.
 
 The human page serves several annotators at once: each gives a name and labels as
 ``<id>.<name>``, holding its own leases. Binding --host to anything but loopback requires a
-token (--token, or one is generated and printed) that the page asks for. The page's URL is printed
-at start.
+token (--token, or one is generated) that the page asks for; it is written to --token-file
+(default ./<id>.token, mode 0600), never printed. Off loopback the page is HTTPS only: with
+--tls-cert/--tls-key, or the labeler's own certificate in --certs DIR when it names the host
+(pbrl certs issue DIR --role labeler --id ID --host ADDRESS); --insecure-http allows plain HTTP
+where no certificate is usable. The page's URL is printed at start.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ def run_scripted(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal
                 log.warning("declining query %s: %s", query.query_id, exc)
                 choice = Choice.SKIP
             except Exception as exc:  # a query no check foresaw: counted, declined, the labeler goes on
-                bus.refusals.error(bus.topics.queries_next, exc)
+                bus.refusals.error(bus.topics.queries_next(labeler_id), exc)
                 choice = Choice.SKIP
             desk.answer(labeler_id, cfg.teacher, query, choice, time.monotonic() - arrived)
             counts["sent"] += 1
@@ -81,6 +84,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", help="human page: address to bind (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="human page: port (default 8000; 0 picks a free one)")
     parser.add_argument("--token", help="human page: token the page must send (required off loopback)")
+    parser.add_argument("--token-file", metavar="FILE",
+                        help="human page: where the token is written, mode 0600 (default ./ID.token)")
+    parser.add_argument("--tls-cert", metavar="FILE", help="human page: HTTPS certificate (PEM)")
+    parser.add_argument("--tls-key", metavar="FILE", help="human page: the certificate's private key")
+    parser.add_argument("--insecure-http", action="store_true", default=None,
+                        help="human page: allow plain HTTP off loopback when no certificate is usable")
     parser.add_argument("--instructions", help="human page: the task, shown to annotators above the "
                                                "clips (e.g. \"prefer the clip that hops forward faster\")")
     parser.add_argument("--max-labels", type=int, help="stop after this many accepted labels")
@@ -88,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cfg = role_config(args, "labeler", LabelerConfig, teacher=args.teacher, seed=args.seed,
                       host=args.host, port=args.port, token=args.token, max_labels=args.max_labels,
-                      instructions=args.instructions)
+                      instructions=args.instructions, token_file=args.token_file,
+                      tls_cert=args.tls_cert, tls_key=args.tls_key, insecure_http=args.insecure_http)
     labeler_id = f"labeler-{cfg.teacher}" if args.id == _ID_TEMPLATE else args.id
     try:
         check_name("labeler id (--id)", labeler_id)

@@ -16,7 +16,19 @@ HTTP API (JSON; every /api request carries ``X-Pbrl-Token`` when a token is set)
     POST /api/label  {"key", "query_id", "choice": "left|right|equal|skip"} -> the service's ack
 
 The page itself (``/``, ``/static/...``) holds no data and loads without the token, so that it can
-ask for one. Binding to a non-loopback address without a token generates one (printed at start).
+ask for one. Binding to a non-loopback address without a token generates one. The token (given or
+generated) is never printed: it is written to ``token_file`` (default ``./<labeler id>.token``),
+created 0600 (an existing file is replaced by a new 0600 one), and the log names that file.
+
+HTTPS: off loopback the page is served over TLS only (the token and the labels cross the network).
+Its certificate is ``tls_cert``/``tls_key`` (--tls-cert/--tls-key) when given, else the labeler's
+own certificate in the bus's certs folder (``--certs DIR``: DIR/labeler/<id>.pem), which must name
+the bound host (``pbrl certs issue DIR --role labeler --id ID --host ADDRESS``; for a wildcard bind,
+some address besides its pbrl name). Without a usable certificate it refuses to start, unless
+``insecure_http`` (--insecure-http) allows plain HTTP, with a warning. On loopback the page is plain
+HTTP (a browser on the same host) unless ``tls_cert`` is given. The TLS handshake runs in the
+connection's handler thread (with SOCKET_TIMEOUT_S), so a client that never finishes it holds up
+no one else; a plain HTTP request to a TLS page gets its connection closed.
 
 What it refuses: a body without a non-negative ``Content-Length`` of at most 4 KiB; a name that is
 not 1-32 of ``[A-Za-z0-9_-]`` (nothing after it, not even a newline). A connection that stalls
@@ -34,10 +46,13 @@ or slow them down (0.25x, 0.5x, 1x).
 from __future__ import annotations
 
 import hmac
+import ipaddress
 import json
 import logging
+import os
 import re
 import secrets
+import ssl
 import threading
 import time
 from collections import deque
@@ -52,7 +67,7 @@ from pbrl.config import ConfigError
 from pbrl.process import StopSignal
 from pbrl.schema import Choice, PreferenceQuery
 
-from labeler.config import LabelerConfig, is_loopback, page_url
+from labeler.config import LabelerConfig, default_token_file, is_loopback, page_url
 from labeler.queries import QueryDesk
 from labeler.render import Clip, ClipRenderer
 
@@ -70,6 +85,163 @@ _LEASE_MARGIN_NS = 5_000_000_000  # a prepared query this close to its lease's e
 _MAX_WAIT_S = 20.0
 SOCKET_TIMEOUT_S = 10.0   # a client that sends or reads nothing for this long is dropped
 MAX_HANDLERS = 16         # connections handled at once; the next one gets 503
+_WILDCARDS = ("0.0.0.0", "::", "")
+
+
+@dataclass
+class PageTLS:
+    """The page's server-side TLS: the context and the host names its certificate carries."""
+
+    context: ssl.SSLContext
+    cert: Path
+    names: list[str]   # the certificate's subjectAltName entries (IP addresses and DNS names)
+
+
+def _cert_names(cert_file: Path) -> tuple[list[str], bool]:
+    """(the SAN's IP addresses and DNS names, whether it may serve TLS: serverAuth or no EKU)."""
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    cert = x509.load_pem_x509_certificate(cert_file.read_bytes())
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        names = [*map(str, san.get_values_for_type(x509.IPAddress)), *san.get_values_for_type(x509.DNSName)]
+    except x509.ExtensionNotFound:
+        names = []
+    try:
+        usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        server = ExtendedKeyUsageOID.SERVER_AUTH in usage
+    except x509.ExtensionNotFound:
+        server = True
+    return names, server
+
+
+def _names_host(names: list[str], host: str) -> bool:
+    try:
+        want = ipaddress.ip_address(host)
+    except ValueError:
+        return host.lower().rstrip(".") in {n.lower().rstrip(".") for n in names}
+    for name in names:
+        try:
+            if ipaddress.ip_address(name) == want:
+                return True
+        except ValueError:
+            continue
+    return False
+
+
+def _dialable(names: list[str]) -> list[str]:
+    """The names a browser can open the page by: not pbrl's own ``<id>.<role>.pbrl``."""
+    return [n for n in names if not n.lower().endswith(".pbrl")]
+
+
+def _load_tls(cert: Path, key: Path, what: str) -> ssl.SSLContext:
+    for path in (cert, key):
+        if not path.is_file():
+            raise ConfigError(f"{what}: {path} is missing")
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    try:
+        context.load_cert_chain(cert, key)
+    except (ssl.SSLError, OSError, ValueError) as exc:
+        raise ConfigError(f"{what}: cannot load certificate {cert} with key {key}: {exc}") from None
+    return context
+
+
+def page_tls(cfg: LabelerConfig, certs: str, labeler_id: str) -> PageTLS | None:
+    """The page's TLS, or None for plain HTTP; ConfigError where off loopback has no usable
+    certificate and ``insecure_http`` is not set. ``certs``: the bus's certs folder ("" if none)."""
+    host = cfg.host
+    wildcard = host in _WILDCARDS
+    if cfg.tls_cert:
+        cert, key = Path(cfg.tls_cert), Path(cfg.tls_key)
+        context = _load_tls(cert, key, "--tls-cert/--tls-key")
+        try:
+            names, _ = _cert_names(cert)
+        except ValueError:   # a chain or a form cryptography does not read: the SAN is not checked
+            names = []
+        if not wildcard and not _names_host(names, host):
+            log.warning("the page's certificate %s does not name %s (it names %s): browsers opening "
+                        "https://%s/ will warn", cert, host, ", ".join(names) or "nothing", host)
+        return PageTLS(context, cert, names)
+    if is_loopback(host):
+        return None
+    address = "ADDRESS" if wildcard else host
+    plain_http = ("--insecure-http serves it over plain HTTP instead, where anyone on the network "
+                  "can read the token and the labels")
+    if certs:
+        from pbrl.certs import cert_paths
+
+        cert, key = cert_paths(certs, "labeler", labeler_id)
+        issue = f"pbrl certs issue {certs} --role labeler --id {labeler_id} --host {address}"
+        if not (cert.exists() and key.exists()):
+            problem = f"the labeler's certificate {cert} is missing"
+        else:
+            try:
+                names, server = _cert_names(cert)
+            except ValueError as exc:
+                raise ConfigError(f"certs {certs}: cannot read {cert}: {exc}") from None
+            if wildcard:
+                covered = bool(_dialable(names))
+                problem = (f"the labeler's certificate {cert} names no address the page can be "
+                           f"opened at (it names {', '.join(names) or 'nothing'})")
+            else:
+                covered = _names_host(names, host)
+                problem = (f"the labeler's certificate {cert} does not name {host} "
+                           f"(it names {', '.join(names) or 'nothing'})")
+            if covered and server:
+                return PageTLS(_load_tls(cert, key, f"certs {certs}"), cert, names)
+            if covered:
+                problem = f"the labeler's certificate {cert} is not for serving TLS (no serverAuth)"
+        advice = (f"issue one that names the address annotators open the page at with `{issue}` "
+                  f"(and restart the labeler), or give one with --tls-cert FILE --tls-key FILE")
+        if not cfg.insecure_http:
+            raise ConfigError(f"the labeling page on {host} (off loopback) is served over HTTPS, but "
+                              f"{problem}: {advice}; {plain_http}")
+        log.warning("INSECURE: the labeling page on %s is served over PLAIN HTTP (--insecure-http): "
+                    "anyone on the network can read the token and the labels; %s: %s",
+                    host, problem, advice)
+        return None
+    if not cfg.insecure_http:
+        raise ConfigError(
+            f"the labeling page on {host} (off loopback) is served over HTTPS, and no certificate "
+            f"is given: pass --tls-cert FILE --tls-key FILE, or the run's certificates with --certs "
+            f"DIR, where the labeler's certificate names the host (`pbrl certs issue DIR --role "
+            f"labeler --id {labeler_id} --host {address}`); {plain_http}")
+    log.warning("INSECURE: the labeling page on %s is served over PLAIN HTTP (--insecure-http): anyone "
+                "on the network can read the token and the labels; give it a certificate with "
+                "--tls-cert FILE --tls-key FILE or --certs DIR", host)
+    return None
+
+
+def write_token_file(path: str | Path, token: str) -> Path:
+    """Write ``token`` to ``path`` readable by its owner only: a new file created 0600 that
+    replaces any old one (whose mode is not trusted); returns the absolute path."""
+    path = Path(path).absolute()
+    if path.is_dir():
+        raise ConfigError(f"token_file {path} is a folder: name a file")
+    try:
+        mode = path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        mode = None
+    except OSError as exc:
+        raise ConfigError(f"token_file {path}: {exc.strerror}") from None
+    if mode is not None and mode & 0o077:
+        log.warning("token file %s was readable by others (mode %03o): replaced by a 0600 one", path, mode)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    except OSError as exc:
+        raise ConfigError(f"cannot write the token file {path}: {exc.strerror}; "
+                          "set another one with --token-file FILE") from None
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(token + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
 
 
 @dataclass
@@ -244,12 +416,16 @@ class LabelingServer(ThreadingHTTPServer):
 
     daemon_threads = True
 
-    def __init__(self, page: PageState, host: str, port: int, token: str):
+    def __init__(self, page: PageState, host: str, port: int, token: str,
+                 tls: ssl.SSLContext | None = None):
         self.page = page
         self.token = token
         self.loopback = is_loopback(host)
+        self.tls = tls
         self._handlers = threading.BoundedSemaphore(MAX_HANDLERS)
         super().__init__((host, port), Handler)
+        if tls is not None:   # accept() hands out TLS sockets; each handshakes in its own thread
+            self.socket = tls.wrap_socket(self.socket, server_side=True, do_handshake_on_connect=False)
 
     @property
     def port(self) -> int:
@@ -267,9 +443,22 @@ class LabelingServer(ThreadingHTTPServer):
 
     def process_request_thread(self, request, client_address):
         try:
+            if self.tls is not None and not self._handshake(request, client_address):
+                self.shutdown_request(request)
+                return
             super().process_request_thread(request, client_address)
         finally:
             self._handlers.release()
+
+    @staticmethod
+    def _handshake(request, client_address) -> bool:
+        try:
+            request.settimeout(SOCKET_TIMEOUT_S)
+            request.do_handshake()
+            return True
+        except (ssl.SSLError, OSError) as exc:   # plain HTTP, a stalled or an untrusting client
+            log.debug("%s: TLS handshake failed: %s", client_address[0], exc)
+            return False
 
     def _refuse_busy(self, request) -> None:
         body = json.dumps({"error": f"the labeler is serving {MAX_HANDLERS} connections: "
@@ -448,25 +637,45 @@ class Handler(BaseHTTPRequestHandler):
             self._error(HTTPStatus.BAD_REQUEST, str(exc))
 
 
+def _shown_host(host: str, tls: PageTLS | None) -> str:
+    """The host of the printed URL: for a wildcard bind over TLS, a name its certificate carries
+    (loopback first, as for plain HTTP)."""
+    if tls is None or host not in _WILDCARDS:
+        return host
+    names = _dialable(tls.names)
+    for loop in ("127.0.0.1", "localhost", "::1"):
+        if _names_host(names, loop):
+            return loop
+    return names[0] if names else host
+
+
 def serve(bus: Bus, cfg: LabelerConfig, labeler_id: str, stop: StopSignal) -> None:
     """Run the page until ``stop`` is set."""
+    tls = page_tls(cfg, bus.cfg.certs, labeler_id)
     token = cfg.token
-    generated = False
     if not is_loopback(cfg.host) and not token:
-        token, generated = secrets.token_urlsafe(18), True
+        token = secrets.token_urlsafe(18)
     page = PageState(bus, cfg, labeler_id, stop)
     try:
-        server = LabelingServer(page, cfg.host, cfg.port, token)
+        server = LabelingServer(page, cfg.host, cfg.port, token, tls.context if tls else None)
     except OSError as exc:
         raise ConfigError(f"cannot serve the labeling page on {cfg.host}:{cfg.port}: {exc.strerror}; "
                           "pick another --port (0: any free one) or --host") from None
+    try:
+        token_file = write_token_file(cfg.token_file or default_token_file(labeler_id), token) \
+            if token else None
+    except BaseException:
+        server.server_close()
+        raise
     page.start()
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
                               name="http", daemon=True)
     thread.start()
-    print(f"labeling page on {page_url(cfg.host, server.port)} (bound to {cfg.host})", flush=True)
-    if generated:
-        print(f"token (the page asks for it): {token}", flush=True)
+    url = page_url(_shown_host(cfg.host, tls), server.port, tls is not None)
+    print(f"labeling page on {url} (bound to {cfg.host}"
+          + (f", certificate {tls.cert})" if tls else ")"), flush=True)
+    if token_file is not None:
+        print(f"token in {token_file} (mode 0600): the page asks for it", flush=True)
     try:
         while not stop.wait(0.2):
             pass

@@ -36,7 +36,7 @@ TOPIC_SCHEMAS: dict[str, type[Message]] = {
     "reward/model": RewardModelSnapshot,
     "reward/latest": RewardModelSnapshot,
     "reward/predict": RewardPredictReply,
-    "queries/next": PreferenceQuery,
+    "queries/next/*": PreferenceQuery,
     "queries/issued": PreferenceQuery,
     "labels/*": Label,
     "acks/*": LabelAck,
@@ -54,6 +54,21 @@ def check_name(kind: str, name: str) -> str:
             f"{kind} {name!r} must be non-empty and use only letters, digits, '-', '_' and '.'"
         )
     return name
+
+
+def owns_labeler(process_id: str, labeler_id: str) -> bool:
+    """Whether ``labeler_id`` is one of ``process_id``'s labeler ids: the process id itself, or
+    ``<process_id>.<name>`` (the human page's annotators). The key ``labels/<labeler_id>`` (and
+    ``queries/next/<labeler_id>``, ``acks/<labeler_id>``) thereby names the process that may use
+    it, which a router's access control can bind to that process's identity.
+
+        >>> owns_labeler("labeler-human", "labeler-human.alice"), owns_labeler("lab", "lab2")
+        (True, False)
+    """
+    if not process_id or not labeler_id.startswith(process_id):
+        return False
+    rest = labeler_id[len(process_id):]
+    return rest == "" or (rest.startswith(".") and len(rest) > 1)
 
 
 def match(pattern: str, relative_key: str) -> bool:
@@ -132,9 +147,27 @@ class Topics:
     def reward_predict(self) -> str:
         return self.key("reward/predict")
 
+    def queries_next(self, labeler_id: str) -> str:
+        """Where ``labeler_id`` pulls its next query (``?lease_s=S``): the key names the labeler."""
+        return self.key(f"queries/next/{labeler_id}")
+
     @property
-    def queries_next(self) -> str:
-        return self.key("queries/next")
+    def queries_next_all(self) -> str:
+        """What the reward service serves: every labeler's ``queries/next/<labeler_id>``."""
+        return self.key("queries/next/*")
+
+    def queries_next_labeler(self, key: str) -> str:
+        """The labeler id of a ``queries/next/<labeler_id>`` key of this run; ValueError for any
+        other key (a wildcard one included).
+
+            >>> Topics("r").queries_next_labeler("pbrl/r/queries/next/labeler-human.alice")
+            'labeler-human.alice'
+        """
+        relative = self.relative(key)
+        head, _, labeler_id = relative.rpartition("/")
+        if head != "queries/next":
+            raise ValueError(f"ask on queries/next/<your labeler id>, not {relative[:80]!r}")
+        return check_name("labeler id", labeler_id)
 
     @property
     def queries_issued(self) -> str:
@@ -154,6 +187,11 @@ class Topics:
     @property
     def acks_all(self) -> str:
         return self.key("acks/*")
+
+    def acks_of_names(self, process_id: str) -> str:
+        """The acks of every ``<process_id>.<name>`` labeler (not of ``process_id`` itself:
+        that is :meth:`acks`); zenoh's ``$*`` matches within one chunk."""
+        return self.key(f"acks/{process_id}.$*")
 
     def metrics(self, source_id: str) -> str:
         return self.key(f"metrics/{source_id}")

@@ -6,6 +6,7 @@ name (``pbrl.config.ConfigError``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from pbrl import devices, envs
@@ -103,8 +104,10 @@ class RewardServiceConfig:
     christiano_scale_steps: int = 5_000_000  # c of "christiano" (5e6: the paper's Atari runs; 2e6 MuJoCo)
 
     # leases and reporting
-    lease_s: float = 60.0
-    max_lease_s: float = 3600.0
+    lease_s: float = 60.0              # a pull's lease when it asks for none
+    max_lease_s: float = 900.0         # a longer lease_s is cut to this (labeler.human_lease_s: 600)
+    max_leases_per_labeler: int = 16   # live leases one labeler id may hold; a pull beyond gets no
+                                       # query, so no labeler can hold every pending one; 0: no cap
     metrics_interval_s: float = 2.0
 
     def __post_init__(self):
@@ -136,6 +139,12 @@ class RewardServiceConfig:
             raise ConfigError(f"reward_service.heldout_fraction must be in [0, 1), not {self.heldout_fraction}")
         if not 0.0 <= self.error_model_rate < 1.0:
             raise ConfigError(f"reward_service.error_model_rate must be in [0, 1), not {self.error_model_rate}")
+        if not (math.isfinite(self.max_lease_s) and self.max_lease_s > 0):
+            raise ConfigError(f"reward_service.max_lease_s must be a number of seconds > 0, not {self.max_lease_s}")
+        if isinstance(self.max_leases_per_labeler, bool) or not isinstance(self.max_leases_per_labeler, int) \
+                or self.max_leases_per_labeler < 0:
+            raise ConfigError(f"reward_service.max_leases_per_labeler must be a whole number >= 0 (0: no "
+                              f"cap), not {self.max_leases_per_labeler!r}")
         if not 0 < self.lease_s <= self.max_lease_s:
             raise ConfigError(f"reward_service.lease_s must be in (0, max_lease_s={self.max_lease_s}], "
                               f"not {self.lease_s}")

@@ -5,8 +5,9 @@
 
 Cuts the actors' trajectory chunks (traj/*) into a pool of segments, selects pairs to ask about
 with an acquisition function over the ensemble, hands them to labelers under a lease
-(queryable queries/next, parameters ``labeler=<id>&lease_s=<seconds>``), acknowledges their
-labels (labels/* -> acks/<labeler_id>), trains the ensemble and publishes each new version on
+(queryable queries/next/<labeler_id>, parameter ``lease_s=<seconds>``, at most max_lease_s, at most
+max_leases_per_labeler live at once), acknowledges their labels (labels/* -> acks/<labeler_id>;
+refused unless published by that labeler's process: its process id or <process id>.<name>), trains the ensemble and publishes each new version on
 reward/model (and serves it on reward/latest). The queryable reward/predict returns normalised
 per-member rewards, their mean and std for a batch of (obs, action).
 

@@ -1,8 +1,10 @@
 """Pending queries, labeler leases, answers and the label budget.
 
 A query is handed to one labeler at a time under a lease; a lease that runs out puts the query
-back in the queue. A label is accepted once per query id, only from the labeler holding a live
-lease; everything else is refused with a reason. Queries and accepted labels are written to the
+back in the queue, and one labeler holds at most ``max_leases_per_labeler`` at once. A label is
+accepted once per query id, only from the labeler holding a live lease and only as published by
+that labeler's process (``P`` or ``P.<name>`` for process id P); everything else is refused with a
+reason. Queries and accepted labels are written to the
 :class:`StateStore` (fsync'd) before they take effect, and replayed from it at start.
 """
 
@@ -17,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbrl.schema import Choice, Label, PreferenceQuery, encode, label_value
+from pbrl.topics import owns_labeler
 from reward_service.config import RewardServiceConfig
 from reward_service.store import LABEL, LEASE, QUERY, StateStore
 
@@ -36,6 +39,7 @@ class Answer:
 
     refusal: str = ""
     trainable: tuple[PreferenceQuery, float] | None = None
+    reason: str = ""       # a refusal's counter slug where it has one ("source": another process's label)
 
 
 def _sequence_number(query_id: str) -> int:
@@ -50,11 +54,13 @@ def _when(ns: int) -> str:
 
 class QueryBook:
     """``pending``: issued, unanswered queries in issue order; ``labeled``: accepted, trainable
-    answers as (query, P[left ≻ right]) in arrival order."""
+    answers as (query, P[left ≻ right]) in arrival order. ``max_leases_per_labeler``: the live
+    leases one labeler id may hold (0: no cap)."""
 
-    def __init__(self, store: StateStore, clock=time.time_ns):
+    def __init__(self, store: StateStore, clock=time.time_ns, max_leases_per_labeler: int = 0):
         self.store = store
         self.clock = clock
+        self.max_leases_per_labeler = max_leases_per_labeler
         self.pending: dict[str, PreferenceQuery] = {}
         self.leases: dict[str, Lease] = {}
         self.closed: dict[str, str] = {}
@@ -64,6 +70,7 @@ class QueryBook:
         self.skipped = 0
         self.refused = 0
         self.leases_expired = 0
+        self.leases_withheld = 0   # pulls left without a query because their labeler held its cap
         self._replay()
 
     def _replay(self) -> None:
@@ -110,12 +117,21 @@ class QueryBook:
     def leased(self) -> int:
         return len(self.pending) - self.queue_length
 
+    def held_by(self, labeler: str) -> int:
+        """Live leases ``labeler`` holds."""
+        now = self.clock()
+        return sum(1 for lease in self.leases.values() if lease.labeler == labeler and lease.expires_ns > now)
+
     def lease(self, labeler: str, lease_s: float) -> PreferenceQuery | None:
         """The oldest query no one holds, leased to ``labeler`` for ``lease_s`` seconds; None when
-        every pending query is leased (or none is pending)."""
+        every pending query is leased (or none is pending), or when ``labeler`` already holds
+        ``max_leases_per_labeler`` live leases (counted in ``leases_withheld``)."""
         now = self.clock()
         for qid, q in self.pending.items():
             if self._live(qid, now) is None:
+                if self.max_leases_per_labeler and self.held_by(labeler) >= self.max_leases_per_labeler:
+                    self.leases_withheld += 1
+                    return None
                 expires = now + int(lease_s * 1e9)
                 self.leases[qid] = Lease(labeler, expires)
                 # not fsync'd: a lease lost to a power cut only makes the query available sooner
@@ -138,9 +154,17 @@ class QueryBook:
 
     # ------------------------------------------------------------------ answers
 
-    def answer(self, label: Label, labeler: str) -> Answer:
-        """Accept ``label`` from ``labeler`` (durably; an empty ``label.labeler_id`` becomes
-        ``labeler``), or refuse it with the reason."""
+    def answer(self, label: Label, labeler: str, source: str | None = None) -> Answer:
+        """Accept ``label`` from ``labeler`` (the id of its topic ``labels/<labeler>``; durably; an
+        empty ``label.labeler_id`` becomes ``labeler``), or refuse it with the reason. ``source``:
+        the process that published it (``label.header.source_id``, stamped by its bus), which must
+        be ``labeler``'s: ``labeler`` is ``source`` or ``<source>.<name>`` (None: not checked)."""
+        if source is not None and not owns_labeler(source, labeler):
+            self.refused += 1
+            return Answer(refusal=(f"source: labels/{labeler} was published by process {source[:64]!r}, "
+                                   f"and a process publishes only its own labeler ids (its process id "
+                                   f"or <process id>.<name>); label as {labeler} from that process"),
+                          reason="source")
         reason = self._refusal(label, labeler)
         if reason:
             self.refused += 1
@@ -166,7 +190,7 @@ class QueryBook:
         now = self.clock()
         if lease is None:
             return (f"query {qid} is not leased to {labeler}: its lease expired and it went back to the "
-                    "queue (or it was never pulled); pull it again from queries/next")
+                    "queue (or it was never pulled); pull it again from queries/next/<labeler id>")
         if lease.expires_ns <= now:
             return (f"expired: the lease of {lease.labeler} on query {qid} ran out at {_when(lease.expires_ns)}; "
                     "the query went back to the queue; ask for a longer lease_s")

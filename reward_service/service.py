@@ -58,7 +58,7 @@ _PREDICT_HOT_S = 0.05   # after a reward/predict, poll at the shortest pause thi
 
 
 def parse_parameters(text: str) -> dict[str, str]:
-    """``labeler=a&lease_s=30`` (or zenoh's ``;`` separator) -> {"labeler": "a", "lease_s": "30"}."""
+    """``lease_s=30&x=1`` (or zenoh's ``;`` separator) -> {"lease_s": "30", "x": "1"}."""
     out = {}
     for part in text.replace(";", "&").split("&"):
         key, _, value = part.partition("=")
@@ -77,7 +77,7 @@ class RewardService:
         self.device = devices.resolve(cfg.device, "reward_service.device")
         self.rng = np.random.default_rng(cfg.seed)
         self.pool = SegmentPool(cfg.segment_length, cfg.pool_size, cfg.short_tail)
-        self.book = QueryBook(store)
+        self.book = QueryBook(store, max_leases_per_labeler=cfg.max_leases_per_labeler)
         self.budget = LabelBudget(cfg)
         self.labels = LabelSet(cfg.state_only, cfg.heldout_fraction)
         for q, y in self.book.labeled:
@@ -99,7 +99,7 @@ class RewardService:
         self.env_agreement = float("nan")
         self._seq: dict[tuple[str, int], int] = {}
         self.counts = {"chunks_rejected": 0, "chunks_missed": 0, "predict_requests": 0,
-                       "predict_errors": 0, "acquisitions": 0}
+                       "predict_errors": 0, "acquisitions": 0, "leases_capped": 0}
         t = bus.topics
         self.env_spec = V.EnvSpec.of(cfg.env) if cfg.env else None
         self._chunks = bus.subscribe(t.traj_all, TrajectoryChunk, capacity=256, ring=True,
@@ -107,7 +107,7 @@ class RewardService:
         self._labels = bus.subscribe(t.labels_all, Label, capacity=1024, check=V.check_label)
         self._predict = bus.serve(t.reward_predict)
         self._latest = bus.serve(t.reward_latest)
-        self._next = bus.serve(t.queries_next)
+        self._next = bus.serve(t.queries_next_all)
         self._model_pub = bus.publisher(t.reward_model, cache=CACHE_MODELS)
         self._issued_pub = bus.publisher(t.queries_issued, cache=CACHE_SMALL)
         self._metrics_pub = bus.publisher(t.metrics(bus.process_id))
@@ -222,18 +222,29 @@ class RewardService:
         return served
 
     def _hand_out(self, q) -> None:
-        params = parse_parameters(str(q.parameters))
-        labeler = params.get("labeler", "")
+        """``queries/next/<labeler id>?lease_s=S``: the oldest free query, leased to the key's
+        labeler for S seconds (at most max_lease_s: the reply's lease_expires_ns says when it
+        ends), or nothing (none free, or the labeler holds max_leases_per_labeler already)."""
         try:
-            check_name("labeler", labeler)
+            labeler = self.bus.topics.queries_next_labeler(str(q.key_expr))
+            if len(labeler) > V.MAX_ID_CHARS:
+                raise ValueError(f"a labeler id has at most {V.MAX_ID_CHARS} characters, not {len(labeler)}")
+            params = parse_parameters(str(q.parameters))
+            named = params.get("labeler")
+            if named is not None and named != labeler:
+                raise ValueError(f"labeler={named[:64]!r} does not match the key's labeler id {labeler!r}: "
+                                 f"ask on queries/next/<your labeler id> (the labeler parameter is not needed)")
             lease_s = float(params.get("lease_s") or self.cfg.lease_s)
-            if not 0 < lease_s <= self.cfg.max_lease_s:
-                raise ValueError(f"lease_s must be in (0, {self.cfg.max_lease_s}], not {lease_s}")
+            if not (math.isfinite(lease_s) and lease_s > 0):
+                raise ValueError(f"lease_s must be a number of seconds > 0 (at most max_lease_s="
+                                 f"{self.cfg.max_lease_s:g} are granted), not {lease_s}")
         except ValueError as exc:
-            q.reply_err(f"queries/next needs parameters labeler=<id>&lease_s=<seconds>: {exc}".encode())
+            q.reply_err(f"queries/next/<labeler id>?lease_s=<seconds>: {str(exc)[:300]}".encode())
             return
-        leased = self.book.lease(labeler, lease_s)
+        capped = lease_s > self.cfg.max_lease_s
+        leased = self.book.lease(labeler, min(lease_s, self.cfg.max_lease_s))
         if leased is not None:
+            self.counts["leases_capped"] += capped
             self.bus.reply(q, leased)
 
     # ------------------------------------------------------------------ labels
@@ -252,7 +263,9 @@ class RewardService:
             check_name("labeler id", topic_id)
         except ValueError as exc:
             raise V.Refused(rec.key, "labeler_id", str(exc)) from None
-        answer = self.book.answer(label, topic_id)
+        answer = self.book.answer(label, topic_id, label.header.source_id)
+        if answer.reason:
+            self.bus.refusals.count(rec.key, answer.reason, f"label refused: {answer.refusal}")
         if answer.trainable is not None:
             self.labels.add(*answer.trainable)
         reason = answer.refusal
@@ -461,6 +474,7 @@ class RewardService:
             "queue_length": book.queue_length,
             "leased": book.leased,
             "leases_expired": book.leases_expired,
+            "leases_withheld": book.leases_withheld,
             "queries_issued": book.issued,
             "budget_total": self.cfg.budget_total,
             "budget_left": self.budget.left(book.answered),

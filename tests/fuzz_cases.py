@@ -208,7 +208,10 @@ def topic_cases(rng: np.random.Generator) -> dict[str, list[bytes]]:
         "reward/model": bad_models(rng),
         "queries/issued": bad_queries(rng),
         "labels/stranger": bad_labels(rng),
-        "labels/labeler-oracle": bad_labels(rng)[:2],
+        # the last is well formed, but from the stranger's process: refused (refused/labels/source)
+        "labels/labeler-oracle": [*bad_labels(rng)[:2],
+                                  S.Label(query_id="q0000001", labeler_id="labeler-oracle", teacher="oracle",
+                                          choice=S.Choice.LEFT)],
         "acks/labeler-oracle": [S.LabelAck(query_id="q" * 100_000, labeler_id="labeler-oracle", accepted=True)],
         "metrics/stranger": bad_metrics(),
         "status/learner/learner": bad_statuses(),
@@ -239,10 +242,18 @@ def query_cases(rng: np.random.Generator) -> list[tuple[str, str, bytes | None]]
     for payload in (b"", rng.bytes(100), encoded(over_cap), encoded(huge_shape), encoded(nan),
                     encoded(wrong), encoded(wrong)[:-2], encoded(S.Label(query_id="x"))):
         out.append(("reward/predict", "", payload))
-    for params in ("", "labeler=", "labeler=../../x&lease_s=5", "labeler=a&lease_s=nan",
-                   "labeler=a&lease_s=inf", "labeler=a&lease_s=-1", "labeler=a&lease_s=1e309",
-                   "labeler=" + "a" * 100_000 + "&lease_s=1", "&&&==;;"):
-        out.append(("queries/next", params, None))
+    # the labeler id is the key's last chunk. A pull that is granted holds a query from the run's
+    # labeler for its lease (a finite lease_s over max_lease_s: for max_lease_s), so the granted
+    # ones here ask for a second at most. (A key must fit one zenoh batch: zenoh 1.10 panics on a
+    # get of a 100,000-character key instead of refusing it, so the long id is 5000 characters.)
+    for labeler, params in (("stranger", "labeler="), ("stranger", "labeler=a&lease_s=5"),
+                            ("stranger", "lease_s=nan"), ("stranger", "lease_s=inf"),
+                            ("stranger", "lease_s=-1"), ("stranger", "lease_s=1e309"), ("stranger", "lease_s=0"),
+                            ("stranger", "lease_s=x"), ("a" * 5000, "lease_s=1"), ("*", "lease_s=1"),
+                            ("labeler-oracle", "labeler=stranger&lease_s=1"),
+                            ("stranger", "&&&==;;&lease_s=0.5")):
+        out.append((f"queries/next/{labeler}", params, None))
+    out.append(("queries/**", "lease_s=1", None))
     for key in ("policy/latest", "reward/latest"):
         out.append((key, "x=1", rng.bytes(64)))
     return out

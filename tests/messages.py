@@ -75,7 +75,7 @@ def examples(seed: int = 0) -> dict[str, S.Message]:
         "reward/model": model,
         "reward/predict": request,   # the request travels as a query payload
         "reward/predict#reply": reply,
-        "queries/next": query,
+        "queries/next/oracle-0": query,
         "labels/oracle-0": label,
         "acks/oracle-0": ack,
         "metrics/learner": metrics,

@@ -83,7 +83,7 @@ def test_every_message_type_crosses_between_processes(two_processes, run_id, pro
         assert replies[0].msg.model_version == 5
         latest = bus.query(bus.topics.policy_latest, S.PolicyWeights, timeout=5)
         assert [r.msg.version for r in latest] == [12]
-        query = bus.query(bus.topics.queries_next, S.PreferenceQuery, timeout=5)
+        query = bus.query(bus.topics.queries_next("tester"), S.PreferenceQuery, timeout=5)
         assert [r.msg.query_id for r in query] == ["q-000042"]
 
         # liveliness: the echo's token goes away when it stops

@@ -61,11 +61,15 @@ def test_bad_messages_on_every_topic_stop_no_role(procs, tmp_path):
         for key, params, payload in queries:
             selector = bus.topics.key(key) + (f"?{params}" if params else "")
             got = list(bus.session.get(selector, payload=payload, timeout=5.0))
-            replies[(key, params[:30], len(payload or b""))] = got
-            tried[key] = tried.get(key, 0) + 1
+            kind = "queries/next" if key.startswith("queries/") else key   # its labeler id folded
+            replies[(kind, key[:40], params[:30], len(payload or b""))] = got
+            tried[kind] = tried.get(kind, 0) + 1
         # the predict queryable answered each bad request with an error, not silence
-        predict = [r for (k, _, _), rs in replies.items() if k == "reward/predict" for r in rs]
+        predict = [r for (k, _, _, _), rs in replies.items() if k == "reward/predict" for r in rs]
         assert len(predict) >= 6
+        # and the lease queryable each bad pull (all but the last, a half-second lease, are bad)
+        pulls = [r for (k, _, _, _), rs in replies.items() if k == "queries/next" for r in rs]
+        assert sum(r.err is not None for r in pulls) >= 10, [(r.err or r.ok) for r in pulls]
 
         # afterwards: every role still runs as its first process, and the run goes on
         labels_after_fuzz = accepted_labels(run_dir)
@@ -94,6 +98,7 @@ def test_bad_messages_on_every_topic_stop_no_role(procs, tmp_path):
         service = refused["reward-service"]
         for prefix in ("refused/traj/", "refused/labels/", "refused/reward/predict/"):
             assert any(k.startswith(prefix) for k in service), (prefix, service)
+        assert service.get("refused/labels/source", 0) >= 1, service   # the stranger's label as labeler-oracle
 
     assert procs.wait(p, 400) == 0, procs.output(p)[-4000:]
     out = procs.output(p)

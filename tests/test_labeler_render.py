@@ -305,7 +305,7 @@ def _serve(bus: Bus, queries: list[S.PreferenceQuery], state_dir, budget: int, s
     tests/procs/query_server.py serves it (which builds MuJoCo queries only)."""
     book = QueryBook(StateStore(str(state_dir)))
     book.add(queries)
-    server = bus.serve(bus.topics.queries_next)
+    server = bus.serve(bus.topics.queries_next_all)
     labels = bus.subscribe(bus.topics.labels_all, S.Label)
     acks = {}
     try:
@@ -313,7 +313,7 @@ def _serve(bus: Bus, queries: list[S.PreferenceQuery], state_dir, budget: int, s
             request = server.get(timeout=0.02)
             if request is not None:
                 params = parse_parameters(str(request.parameters))
-                leased = book.lease(params["labeler"], float(params["lease_s"]))
+                leased = book.lease(str(request.key_expr).rsplit("/", 1)[-1], float(params["lease_s"]))
                 if leased is not None:
                     bus.reply(request, leased)
                 request.drop()

@@ -143,3 +143,40 @@ def test_bad_command_line_is_a_clear_error(capsys):
     import signal
 
     assert signal.getsignal(signal.SIGPIPE) == signal.SIG_IGN
+
+
+@pytest.mark.timeout(60)
+def test_a_query_desk_serves_only_its_own_labeler_ids_and_hears_only_their_acks(router, run_id):
+    from labeler.queries import QueryDesk
+
+    query = make_queries(ENV, 1, 2, 0)[0]
+    with Bus(BusConfig(connect=[router]), run_id, role="labeler", process_id="lab") as mine, \
+            Bus(BusConfig(connect=[router]), run_id, role="reward-service", process_id="svc") as service:
+        desk = QueryDesk(mine)
+        try:
+            for foreign in ("labx", "other", "other.lab", "lab.", "x.lab"):
+                with pytest.raises(ValueError, match=f"labeler id '{foreign}' is not this process's"):
+                    desk.pull(foreign, 30)
+                with pytest.raises(ValueError, match="is not this process's"):
+                    desk.answer(foreign, "oracle", query, S.Choice.LEFT, 0.1)
+            with pytest.raises(ValueError, match="must be non-empty"):
+                desk.pull("lab/../x", 30)
+            labels = service.subscribe(service.topics.labels_all, S.Label)
+            pubs = {lid: service.publisher(service.topics.acks(lid))
+                    for lid in ("lab", "lab.alice", "labx", "other")}
+            time.sleep(0.5)   # the subscriptions reach the router
+            for lid in ("lab", "lab.alice"):
+                desk.answer(lid, "oracle", query, S.Choice.LEFT, 0.1)
+                got = labels.get(timeout=5)
+                assert got.key == service.topics.labels(lid) and got.msg.header.source_id == "lab"
+                pubs[lid].put(S.LabelAck(query_id=query.query_id, labeler_id=lid, accepted=True,
+                                         labels_total=len(lid)))
+                ack = desk.wait_ack(lid, query.query_id, timeout=5)
+                assert ack is not None and ack.labels_total == len(lid), lid
+            # acks of another process's ids never reach this desk (its progress would show them)
+            for lid in ("labx", "other"):
+                pubs[lid].put(S.LabelAck(query_id=query.query_id, labeler_id=lid, labels_total=99))
+            time.sleep(0.5)
+            assert desk.progress.labels_total == len("lab.alice")
+        finally:
+            desk.close()

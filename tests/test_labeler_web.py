@@ -3,23 +3,30 @@ protocol-exact query server and by the real reward service."""
 
 from __future__ import annotations
 
+import http.client
 import json
+import logging
 import os
 import re
 import signal
 import socket
+import ssl
+import stat
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import pytest
 
+from pbrl import certs
 from pbrl import schema as S
 from pbrl.bus import Bus
-from pbrl.config import BusConfig
+from pbrl.config import BusConfig, ConfigError
 
 from conftest import free_port, wait_for_port
-from labeler.web import MAX_HANDLERS, SOCKET_TIMEOUT_S
+from labeler.config import LabelerConfig, page_notice, page_url
+from labeler.web import MAX_HANDLERS, SOCKET_TIMEOUT_S, page_tls, write_token_file
 from test_labeler_scripted import start_server, wait_output
 
 CHROMIUM = "/usr/bin/chromium"
@@ -32,13 +39,14 @@ def start_page(procs, router, run_id, *extra: str):
     proc = procs.pbrl("labeler", "--run", run_id, "--connect", router, "--teacher", "human",
                       "--id", "web", *extra, name="web")
     wait_output(procs, proc, "labeling page on", 60)
-    port = int(re.search(r"labeling page on http://[^:]+:(\d+)/", procs.output(proc)).group(1))
+    port = int(re.search(r"labeling page on https?://[^:]+:(\d+)/", procs.output(proc)).group(1))
     wait_for_port(port)
     return proc, port
 
 
 def request(port: int, path: str, token: str | None = None, body: dict | None = None,
-            host: str | None = None) -> tuple[int, bytes]:
+            host: str | None = None, tls: ssl.SSLContext | None = None) -> tuple[int, bytes]:
+    """``tls``: over HTTPS to 127.0.0.1, verified with this context."""
     headers = {"X-Pbrl-Token": token} if token else {}
     if host:
         headers["Host"] = host
@@ -46,9 +54,10 @@ def request(port: int, path: str, token: str | None = None, body: dict | None = 
     if body is not None:
         data = json.dumps(body).encode()
         headers["Content-Type"] = "application/json"
-    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", data=data, headers=headers)
+    scheme = "https" if tls else "http"
+    req = urllib.request.Request(f"{scheme}://127.0.0.1:{port}{path}", data=data, headers=headers)
     try:
-        with urllib.request.urlopen(req, timeout=10) as r:
+        with urllib.request.urlopen(req, timeout=10, context=tls) as r:
             return r.status, r.read()
     except urllib.error.HTTPError as exc:
         return exc.code, exc.read()
@@ -128,25 +137,211 @@ def test_connections_beyond_the_limit_get_503_until_one_frees(procs, router, run
         time.sleep(0.1)
 
 
-@pytest.mark.timeout(60)
-def test_non_loopback_bind_refuses_requests_without_the_token(procs, router, run_id):
-    port = free_port()
-    proc, _ = start_page(procs, router, run_id, "--host", "0.0.0.0", "--port", str(port))
-    token = re.search(r"token \(the page asks for it\): (\S+)", procs.output(proc)).group(1)
+def page_cert(tmp_path: Path, *hosts: str) -> tuple[Path, Path, ssl.SSLContext]:
+    """A run CA in tmp_path/certs and a page certificate it issued for ``hosts``: (cert, key, a
+    client context that trusts that CA only)."""
+    ca = certs.init(tmp_path / "certs")
+    cert, key = certs.issue(tmp_path / "certs", "labeler", "web", hosts=list(hosts))
+    return cert, key, ssl.create_default_context(cafile=str(ca))
 
-    status, body = request(port, "/api/status")
+
+def read_token(path: Path) -> str:
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600, oct(path.stat().st_mode)
+    return path.read_text().strip()
+
+
+@pytest.mark.timeout(60)
+def test_off_loopback_the_page_is_https_with_a_certificate_of_the_run_ca(procs, router, run_id, tmp_path):
+    """Bound to 0.0.0.0 (not loopback) with --tls-cert/--tls-key issued by a pbrl CA: the page
+    answers over HTTPS to a client that verifies it with that CA (the name it dials is in the
+    SAN), plain HTTP gets no page, and the token is in a 0600 file, not in the log."""
+    cert, key, tls = page_cert(tmp_path, "127.0.0.1")
+    port = free_port()
+    token_file = tmp_path / "web.token"
+    proc, _ = start_page(procs, router, run_id, "--host", "0.0.0.0", "--port", str(port),
+                         "--tls-cert", str(cert), "--tls-key", str(key), "--token-file", str(token_file))
+    out = procs.output(proc)
+    assert f"labeling page on https://127.0.0.1:{port}/ (bound to 0.0.0.0, certificate {cert})\n" in out
+    wait_output(procs, proc, f"token in {token_file} (mode 0600)", 10)
+    token = read_token(token_file)
+    assert len(token) >= 20 and token not in procs.output(proc)
+
+    stalled = socket.create_connection(("127.0.0.1", port), timeout=10)   # never says hello
+    began = time.monotonic()
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as raw, \
+            tls.wrap_socket(raw, server_hostname="127.0.0.1") as conn:
+        assert conn.version() in ("TLSv1.2", "TLSv1.3")
+        assert dict(x[0] for x in conn.getpeercert()["subject"])["commonName"] == "labeler/web"
+    with pytest.raises((OSError, http.client.HTTPException)):   # plain HTTP: the connection closes
+        request(port, "/api/status", token=token)
+    with pytest.raises(urllib.error.URLError, match="CERTIFICATE_VERIFY_FAILED"):
+        request(port, "/api/status", token=token, tls=ssl.create_default_context())  # not the run's CA
+    with pytest.raises(ssl.SSLCertVerificationError):   # a name the certificate does not carry
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as raw:
+            tls.wrap_socket(raw, server_hostname="elsewhere.example").close()
+
+    status, body = request(port, "/api/status", tls=tls)
     assert status == 401 and b"token required" in body
-    assert request(port, "/api/status", token="wrong")[0] == 403
-    assert request(port, "/api/join", body={"name": "mallory"})[0] == 401
-    assert request(port, "/api/next?key=x&wait=0")[0] == 401
-    assert request(port, "/api/clip?key=x&query=q-0000&side=left")[0] == 401
-    assert request(port, "/api/label", body={"key": "x", "query_id": "q", "choice": "left"})[0] == 401
-    status, page = request(port, "/")   # the page shell holds no data: it asks for the token
+    assert request(port, "/api/status", token="wrong", tls=tls)[0] == 403
+    assert request(port, "/api/join", body={"name": "mallory"}, tls=tls)[0] == 401
+    assert request(port, "/api/next?key=x&wait=0", tls=tls)[0] == 401
+    assert request(port, "/api/clip?key=x&query=q-0000&side=left", tls=tls)[0] == 401
+    assert request(port, "/api/label", body={"key": "x", "query_id": "q", "choice": "left"}, tls=tls)[0] == 401
+    status, page = request(port, "/", tls=tls)   # the page shell holds no data: it asks for the token
     assert status == 200 and b'id="token"' in page
-    status, body = request(port, "/api/status", token=token)
+    status, body = request(port, "/api/status", token=token, tls=tls)
     assert status == 200 and json.loads(body)["labeler"] == "web"
-    status, body = request(port, "/api/join", token=token, body={"name": "bad name!"})
+    status, body = request(port, "/api/join", token=token, body={"name": "bad name!"}, tls=tls)
     assert status == 400 and b"name must be 1-32 letters" in body
+    status, body = request(port, "/api/join", token=token, body={"name": "alice"}, tls=tls)
+    assert status == 200 and json.loads(body)["labeler_id"] == "web.alice"   # labels as <id>.<name>
+    assert time.monotonic() - began < SOCKET_TIMEOUT_S, "a client that never handshook held the page up"
+    stalled.close()
+
+
+@pytest.mark.timeout(60)
+def test_off_loopback_without_a_certificate_is_refused_unless_insecure_http(procs, router, run_id, tmp_path):
+    token_file = tmp_path / "web.token"
+    proc = procs.pbrl("labeler", "--run", run_id, "--connect", router, "--teacher", "human", "--id", "web",
+                      "--host", "0.0.0.0", "--port", "0", "--token-file", str(token_file), name="refused")
+    assert procs.wait(proc, 30) == 2
+    out = procs.output(proc)
+    assert "pbrl labeler: error: the labeling page on 0.0.0.0 (off loopback) is served over HTTPS, " \
+           "and no certificate is given: pass --tls-cert FILE --tls-key FILE, or the run's " \
+           "certificates with --certs DIR" in out, out
+    assert "pbrl certs issue DIR --role labeler --id web --host ADDRESS" in out and "--insecure-http" in out
+    assert "labeling page on http" not in out and not token_file.exists()
+
+    token_file.write_text("an old token, readable by all\n")
+    token_file.chmod(0o644)
+    proc, port = start_page(procs, router, run_id, "--host", "0.0.0.0", "--port", "0",
+                            "--token-file", str(token_file), "--insecure-http", "--token", "s3cret-token")
+    out = procs.output(proc)
+    assert "INSECURE: the labeling page on 0.0.0.0 is served over PLAIN HTTP (--insecure-http)" in out
+    assert f"labeling page on http://127.0.0.1:{port}/ (bound to 0.0.0.0)" in out
+    wait_output(procs, proc, f"token in {token_file} (mode 0600)", 10)
+    assert read_token(token_file) == "s3cret-token" and "s3cret-token" not in procs.output(proc)
+    assert "was readable by others (mode 644): replaced by a 0600 one" in procs.output(proc)
+    assert request(port, "/api/status")[0] == 401
+    assert request(port, "/api/status", token="s3cret-token")[0] == 200
+
+
+@pytest.fixture
+def tls_router(procs, tmp_path):
+    """A pbrl router with access control over the run CA in tmp_path/certs, whose labeler/web
+    certificate names 127.0.0.1; yields (endpoint, certs folder)."""
+    folder = tmp_path / "certs"
+    certs.init(folder)
+    certs.issue(folder, "router", "router", hosts=["127.0.0.1"])
+    certs.issue(folder, "labeler", "web")   # what the bus needs: no address, no serverAuth
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    procs.pbrl("router", "--acl", str(folder), "--listen", endpoint, name="router")
+    wait_for_port(port)
+    return endpoint, folder
+
+
+@pytest.mark.timeout(90)
+def test_off_loopback_the_page_uses_the_labelers_own_certificate_from_the_certs_folder(
+        procs, run_id, tmp_path, tls_router):
+    """With --certs the page serves the labeler's own certificate when it names the address; one
+    issued without it (the bus's) is refused with the command that issues the right one."""
+    endpoint, folder = tls_router
+    common = ["labeler", "--run", run_id, "--certs", str(folder), "--connect", endpoint, "--teacher",
+              "human", "--id", "web", "--port", "0", "--token-file", str(tmp_path / "web.token")]
+    proc = procs.pbrl(*common, "--host", "0.0.0.0", name="refused")
+    assert procs.wait(proc, 30) == 2
+    assert f"names no address the page can be opened at (it names web.labeler.pbrl): issue one that " \
+           f"names the address annotators open the page at with `pbrl certs issue {folder} --role " \
+           f"labeler --id web --host ADDRESS`" in procs.output(proc), procs.output(proc)
+
+    certs.issue(folder, "labeler", "web", hosts=["127.0.0.1"])
+    proc = procs.pbrl(*common, "--host", "0.0.0.0", name="web")
+    wait_output(procs, proc, "token in", 60)
+    port = int(re.search(r"labeling page on https://127\.0\.0\.1:(\d+)/ \(bound to 0\.0\.0\.0, "
+                         r"certificate \S+labeler/web\.pem\)", procs.output(proc)).group(1))
+    tls = ssl.create_default_context(cafile=str(certs.ca_path(folder)))
+    token = read_token(tmp_path / "web.token")
+    status, body = request(port, "/api/join", token=token, body={"name": "bob"}, tls=tls)
+    assert status == 200 and json.loads(body)["labeler_id"] == "web.bob", body
+
+
+def test_page_tls_choice_of_certificate(tmp_path, caplog):
+    """In process: which certificate the page serves, and what it refuses, for each bind."""
+    folder = tmp_path / "certs"
+    certs.init(folder)
+    certs.issue(folder, "labeler", "web")
+
+    def tls_for(host: str, certs_dir: str = str(folder), **keys):
+        return page_tls(LabelerConfig(teacher="human", host=host, **keys), certs_dir, "web")
+
+    assert tls_for("127.0.0.1") is None and tls_for("localhost", "") is None   # loopback: plain HTTP
+    with pytest.raises(ConfigError, match=re.escape(
+            f"web.pem does not name 10.1.2.3 (it names web.labeler.pbrl): issue one that names the "
+            f"address annotators open the page at with `pbrl certs issue {folder} --role labeler "
+            f"--id web --host 10.1.2.3`")):
+        tls_for("10.1.2.3")
+    with pytest.raises(ConfigError, match=r"labeler/other\.pem is missing: .*--id other --host 10\.1\.2\.3`"):
+        page_tls(LabelerConfig(teacher="human", host="10.1.2.3"), str(folder), "other")
+    with pytest.raises(ConfigError, match="no certificate is given: pass --tls-cert FILE --tls-key FILE"):
+        tls_for("10.1.2.3", "")
+    with caplog.at_level(logging.WARNING, "labeler.web"):
+        assert tls_for("10.1.2.3", insecure_http=True) is None
+        assert tls_for("10.1.2.3", "", insecure_http=True) is None
+    assert caplog.text.count("served over PLAIN HTTP (--insecure-http)") == 2
+
+    certs.issue(folder, "labeler", "web", hosts=["10.1.2.3", "labeler.example"])
+    for host in ("10.1.2.3", "labeler.example", "LABELER.example", "0.0.0.0", "::"):
+        got = tls_for(host)
+        assert got is not None and got.cert == folder / "labeler" / "web.pem", host
+        assert isinstance(got.context, ssl.SSLContext) and "10.1.2.3" in got.names
+    with pytest.raises(ConfigError, match="does not name 10.1.2.4"):
+        tls_for("10.1.2.4")
+
+    own, own_key, _ = page_cert(tmp_path / "given", "127.0.0.1")   # a certificate the user gives wins
+    for host in ("127.0.0.1", "10.9.9.9"):
+        got = tls_for(host, tls_cert=str(own), tls_key=str(own_key))
+        assert got is not None and got.cert == own
+    with pytest.raises(ConfigError, match=r"--tls-cert/--tls-key: .*nothing\.pem is missing"):
+        tls_for("10.9.9.9", tls_cert=str(tmp_path / "nothing.pem"), tls_key=str(own_key))
+    with pytest.raises(ConfigError, match="labeler.tls_key must be given with"):
+        LabelerConfig(teacher="human", tls_cert=str(own))
+
+
+def test_the_token_file_is_created_0600_and_replaces_a_readable_one(tmp_path, caplog):
+    old_umask = os.umask(0)   # the mode comes from the file's creation, not from the umask
+    try:
+        path = write_token_file(tmp_path / "a.token", "tok-1")
+        assert path == tmp_path / "a.token" and read_token(path) == "tok-1"
+        path.chmod(0o666)
+        link_target = tmp_path / "elsewhere"
+        with caplog.at_level(logging.WARNING, "labeler.web"):
+            assert read_token(write_token_file(path, "tok-2")) == "tok-2"
+        assert "was readable by others (mode 666)" in caplog.text
+        (tmp_path / "b.token").symlink_to(link_target)   # a link is replaced, its target not written
+        assert read_token(write_token_file(tmp_path / "b.token", "tok-3")) == "tok-3"
+        assert not link_target.exists() and not (tmp_path / "b.token").is_symlink()
+    finally:
+        os.umask(old_umask)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.token", "b.token"]   # no temporary left
+    with pytest.raises(ConfigError, match="is a folder"):
+        write_token_file(tmp_path, "tok")
+
+
+def test_the_printed_urls_say_https_where_the_page_is_tls():
+    assert page_url("0.0.0.0", 8443, tls=True) == "https://127.0.0.1:8443/"
+    assert page_url("::", 8000) == "http://[::1]:8000/"
+    base = {"host": "127.0.0.1", "port": 8000, "token": "", "tls_cert": "", "insecure_http": False}
+    log = Path("runs/r/logs/labeler-human.log")
+    assert page_notice(base, "labeler-human", log) == "labeling page (labeler-human): http://127.0.0.1:8000/"
+    assert page_notice({**base, "tls_cert": "page.pem"}, "labeler-human", log).startswith(
+        "labeling page (labeler-human): https://127.0.0.1:8000/")
+    assert page_notice({**base, "host": "0.0.0.0"}, "labeler-human", log) == (
+        "labeling page (labeler-human): https://127.0.0.1:8000/ (the page asks for the token in "
+        f"labeler-human.token; see {log})")
+    assert page_notice({**base, "host": "10.0.0.5", "insecure_http": True, "token_file": "/s/t"},
+                       "labeler-human", log).startswith(
+        "labeling page (labeler-human): http://10.0.0.5:8000/ (the page asks for the token in /s/t;")
 
 
 @pytest.mark.timeout(60)
@@ -203,7 +398,8 @@ def chromium(tmp_path):
     with sync_playwright() as p:
         context = p.chromium.launch_persistent_context(
             str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True,
-            args=CHROMIUM_ARGS, bypass_csp=True)  # CSP forbids eval, which wait_for_function uses
+            args=CHROMIUM_ARGS, bypass_csp=True,  # CSP forbids eval, which wait_for_function uses
+            ignore_https_errors=True)  # the page off loopback is HTTPS from a run CA it does not know
         try:
             yield context
         finally:
@@ -358,11 +554,13 @@ def test_page_shows_the_task_the_budget_and_replays_clips_slower(procs, router, 
 
 
 @pytest.mark.timeout(60)
-def test_the_token_field_shows_where_the_page_needs_a_token(procs, router, run_id, chromium):
+def test_the_token_field_shows_where_the_page_needs_a_token(procs, router, run_id, chromium, tmp_path):
+    cert, key, _ = page_cert(tmp_path, "127.0.0.1")
     port = free_port()
-    start_page(procs, router, run_id, "--host", "0.0.0.0", "--port", str(port))
+    start_page(procs, router, run_id, "--host", "0.0.0.0", "--port", str(port), "--tls-cert", str(cert),
+               "--tls-key", str(key), "--token-file", str(tmp_path / "web.token"))
     page = chromium.new_page()
-    page.goto(f"http://127.0.0.1:{port}/")
+    page.goto(f"https://127.0.0.1:{port}/")
     page.wait_for_selector("#token", state="visible", timeout=10_000)
     assert "needs its token" in page.inner_text("#join-error")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -268,3 +269,209 @@ def test_bad_settings_are_refused_by_name():
         RewardServiceConfig(budget_schedule=[[100, 5], [50, 10]])
     with pytest.raises(ConfigError, match="lease_s"):
         RewardServiceConfig(lease_s=0)
+
+
+# ---------------------------------------------------------------------- who may hold and answer a query
+
+
+def test_a_label_published_by_another_process_is_refused_with_the_reason(tmp_path):
+    book = QueryBook(StateStore(tmp_path), Clock())
+    book.add(queries(book, 3))
+    for labeler in ("lab-h.alice", "lab-h.alice", "lab"):
+        book.lease(labeler, 30)
+    # labels/lab-h.alice published by process lab-h2 (its header's source): not lab-h's annotator
+    refused = book.answer(label("q0000000", "lab-h.alice"), "lab-h.alice", source="lab-h2")
+    assert refused.reason == "source" and refused.trainable is None
+    assert refused.refusal.startswith("source: labels/lab-h.alice was published by process 'lab-h2'")
+    assert book.refused == 1 and "q0000000" in book.pending and not book.closed
+    # "lab" is no prefix of "lab-h.alice" (ids are P or P.<name>), nor the empty source anyone's
+    assert book.answer(label("q0000000", "lab-h.alice"), "lab-h.alice", source="lab").reason == "source"
+    assert book.answer(label("q0000002", "lab"), "lab", source="").reason == "source"
+    # from the lease holder's own process: accepted, as P.<name> and as P
+    assert book.answer(label("q0000000", "lab-h.alice"), "lab-h.alice", source="lab-h") == Answer(
+        trainable=book.labeled[-1])
+    assert book.answer(label("q0000001", "lab-h.alice"), "lab-h.alice", source="lab-h").refusal == ""
+    assert book.answer(label("q0000002", "lab"), "lab", source="lab").refusal == ""
+    assert (book.answered, book.refused) == (3, 3)
+
+
+def test_one_labeler_holds_at_most_max_leases_per_labeler(tmp_path):
+    clock = Clock()
+    book = QueryBook(StateStore(tmp_path), clock, max_leases_per_labeler=2)
+    book.add(queries(book, 5))
+    assert [book.lease("greedy", 30).query_id for _ in range(2)] == ["q0000000", "q0000001"]
+    assert book.lease("greedy", 30) is None and book.leases_withheld == 1
+    assert book.held_by("greedy") == 2 and book.queue_length == 3
+    # its annotators and other labelers still get the rest
+    assert book.lease("greedy.alice", 30).query_id == "q0000002"
+    assert book.lease("other", 30).query_id == "q0000003"
+    # an answered or expired lease frees a place
+    assert book.answer(label("q0000000", "greedy"), "greedy").refusal == ""
+    assert book.lease("greedy", 30).query_id == "q0000004"
+    assert book.lease("greedy", 30) is None and book.leases_withheld == 1   # none free: not withheld
+    clock.advance(31)
+    assert book.held_by("greedy") == 0
+    assert [book.lease("greedy", 30).query_id for _ in range(2)] == ["q0000001", "q0000002"]
+    assert book.lease("greedy", 30) is None and book.leases_withheld == 2
+    # without a cap one labeler may lease every query
+    unlimited = QueryBook(StateStore(tmp_path / "b"), clock)
+    unlimited.add(queries(unlimited, 20))
+    assert all(unlimited.lease("lab", 30) for _ in range(20)) and unlimited.lease("lab", 30) is None
+    assert unlimited.leases_withheld == 0
+
+
+def test_lease_settings_are_checked():
+    cfg = RewardServiceConfig()
+    assert (cfg.max_lease_s, cfg.max_leases_per_labeler) == (900.0, 16)
+    from labeler.config import LabelerConfig
+
+    assert LabelerConfig().human_lease_s <= cfg.max_lease_s and LabelerConfig().lease_s <= cfg.max_lease_s
+    with pytest.raises(ConfigError, match=r"lease_s must be in \(0, max_lease_s=900.0\], not 1000"):
+        RewardServiceConfig(lease_s=1000)
+    with pytest.raises(ConfigError, match="max_lease_s must be a number of seconds > 0, not inf"):
+        RewardServiceConfig(max_lease_s=float("inf"))
+    with pytest.raises(ConfigError, match="max_leases_per_labeler must be a whole number >= 0"):
+        RewardServiceConfig(max_leases_per_labeler=-1)
+    assert RewardServiceConfig(max_leases_per_labeler=0).max_leases_per_labeler == 0
+
+
+# ---------------------------------------------------------------------- the service's side, with a stand-in bus
+
+
+class FakeInbox:
+    def __init__(self):
+        self.items = []
+
+    def get(self, timeout=None):
+        return self.items.pop(0) if self.items else None
+
+    def drain(self, limit):
+        out, self.items = self.items[:limit], self.items[limit:]
+        return out
+
+
+class FakeQuery:
+    def __init__(self, key, parameters=""):
+        self.key_expr, self.parameters = key, parameters
+        self.replies, self.errors = [], []
+
+    def reply_err(self, payload: bytes):
+        self.errors.append(payload.decode())
+
+    def drop(self):
+        pass
+
+
+class FakeBus:
+    """What RewardService uses of a Bus, without zenoh: inboxes to fill, puts and replies kept."""
+
+    def __init__(self):
+        from pbrl.config import BusConfig
+        from pbrl.topics import Topics
+        from pbrl.validate import Refusals
+
+        self.topics, self.process_id, self.cfg = Topics("run-1"), "reward-service", BusConfig()
+        self.refusals = Refusals()
+        self.inboxes: dict[str, FakeInbox] = {}
+        self.sent: list[tuple[str, object]] = []
+
+    def subscribe(self, key, cls=None, **_):
+        return self.inboxes.setdefault(key, FakeInbox())
+
+    serve = subscribe
+
+    def publisher(self, key, **_):
+        bus = self
+
+        class Pub:
+            def put(self, msg):
+                bus.sent.append((key, msg))
+        return Pub()
+
+    def reply(self, query, msg):
+        query.replies.append(msg)
+
+
+@pytest.fixture
+def service(tmp_path):
+    from reward_service.service import RewardService
+
+    bus = FakeBus()
+    svc = RewardService(RewardServiceConfig(device="cpu", max_lease_s=100, max_leases_per_labeler=2), bus,
+                        StateStore(tmp_path))
+    svc.book.add(queries(svc.book, 4))
+    yield svc, bus
+    svc.store.close()
+
+
+def pull(svc, bus, key_labeler, parameters="lease_s=30"):
+    q = FakeQuery(bus.topics.queries_next(key_labeler), parameters)
+    bus.inboxes[bus.topics.queries_next_all].items.append(q)
+    svc._serve_query_leases()
+    return q
+
+
+def test_the_lease_goes_to_the_labeler_the_key_names(service):
+    svc, bus = service
+    assert bus.topics.queries_next("lab.alice") == "pbrl/run-1/queries/next/lab.alice"
+    assert bus.topics.queries_next_all == "pbrl/run-1/queries/next/*"
+    got = pull(svc, bus, "lab.alice")
+    assert [r.query_id for r in got.replies] == ["q0000000"] and not got.errors
+    assert svc.book.leases["q0000000"].labeler == "lab.alice"
+    same = pull(svc, bus, "lab", "labeler=lab&lease_s=30")       # the old parameter, if it agrees
+    assert [r.query_id for r in same.replies] == ["q0000001"]
+    other = pull(svc, bus, "lab", "labeler=lab.bob&lease_s=30")
+    assert not other.replies and "labeler='lab.bob' does not match the key's labeler id 'lab'" in other.errors[0]
+    for key in ("*", "x" * 200):
+        bad = FakeQuery(bus.topics.key(f"queries/next/{key}"), "lease_s=1")
+        bus.inboxes[bus.topics.queries_next_all].items.append(bad)
+        svc._serve_query_leases()
+        assert not bad.replies and bad.errors and len(bad.errors[0]) < 400, bad.errors
+    for params in ("lease_s=0", "lease_s=nan", "lease_s=inf", "lease_s=-3", "lease_s=x"):
+        bad = pull(svc, bus, "lab", params)
+        assert not bad.replies and "lease_s" in bad.errors[0], (params, bad.errors)
+    assert len(svc.book.leases) == 2
+
+
+def test_a_lease_over_max_lease_s_is_cut_to_it(service):
+    svc, bus = service
+    before = time.time_ns()
+    got = pull(svc, bus, "lab", "lease_s=100000").replies[0]
+    after = time.time_ns()
+    assert before + 100 * 10**9 <= got.lease_expires_ns <= after + 100 * 10**9
+    assert svc.book.leases[got.query_id].expires_ns == got.lease_expires_ns
+    assert svc.metric_values()["leases_capped"] == 1
+    within = pull(svc, bus, "other", "lease_s=50").replies[0]
+    assert within.lease_expires_ns < got.lease_expires_ns and svc.counts["leases_capped"] == 1
+
+
+def test_a_labeler_at_its_lease_cap_gets_nothing(service):
+    svc, bus = service
+    assert [len(pull(svc, bus, "lab").replies) for _ in range(3)] == [1, 1, 0]
+    assert svc.metric_values()["leases_withheld"] == 1
+    assert len(pull(svc, bus, "lab.alice").replies) == 1    # its own id: its own leases
+
+
+def test_the_service_refuses_a_label_from_another_process_and_acks_why(service):
+    from pbrl.bus import Received
+
+    svc, bus = service
+    q = pull(svc, bus, "lab.alice").replies[0]
+    labels = bus.inboxes[bus.topics.labels_all]
+
+    def send(source, topic_id):
+        msg = label(q.query_id, topic_id)
+        S.stamp(msg.header, "run-1", source, 0)
+        labels.items.append(Received(bus.topics.labels(topic_id), msg))
+        svc._take_labels()
+        key, ack = bus.sent[-1]
+        assert key == bus.topics.acks(topic_id)
+        return ack
+
+    forged = send("mallory", "lab.alice")
+    assert not forged.accepted and forged.reason.startswith("source: labels/lab.alice was published by "
+                                                            "process 'mallory'")
+    assert svc.metric_values()["refused/labels/source"] == 1 and svc.metric_values()["refused"] == 1
+    assert q.query_id in svc.book.pending
+    ack = send("lab", "lab.alice")
+    assert ack.accepted and ack.labels_total == 1 and q.query_id not in svc.book.pending

@@ -78,8 +78,8 @@ class Client:
             self.episodes += 1
 
     def pull(self, lease_s=30.0, timeout=2.0) -> S.PreferenceQuery | None:
-        got = self.bus.query(self.bus.topics.queries_next, S.PreferenceQuery,
-                             parameters=f"labeler={self.labeler}&lease_s={lease_s}", timeout=timeout)
+        got = self.bus.query(self.bus.topics.queries_next(self.labeler), S.PreferenceQuery,
+                             parameters=f"lease_s={lease_s}", timeout=timeout)
         assert len(got) <= 1
         return got[0].msg if got else None
 

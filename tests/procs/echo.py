@@ -2,7 +2,7 @@
 
 Decodes every message of run RUN by its topic's schema and publishes it again under run
 RUN-echo (same relative key), and serves the queryables reward/predict (mean = row sums of obs),
-policy/latest and queries/next (the last such message it received).
+policy/latest and queries/next/* (the last such message it received).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def main() -> int:
     with Bus(bus_config_from_args(args), args.run, role="echo", process_id="echo-0") as bus:
         inbox = bus.inbox(bus.topics.everything)
         serving = {key: bus.serve(bus.topics.key(key))
-                   for key in ("reward/predict", "policy/latest", "queries/next")}
+                   for key in ("reward/predict", "policy/latest", "queries/next/*")}
         last: dict[str, S.Message] = {}
         publishers = {}
         print("ready", flush=True)
@@ -60,7 +60,7 @@ def main() -> int:
                         bus.reply(query, reply)
                     elif key == "policy/latest" and "pbrl.PolicyWeights" in last:
                         bus.reply(query, last["pbrl.PolicyWeights"])
-                    elif key == "queries/next" and "pbrl.PreferenceQuery" in last:
+                    elif key == "queries/next/*" and "pbrl.PreferenceQuery" in last:
                         bus.reply(query, last["pbrl.PreferenceQuery"])
                     query.drop()
         except BusClosed:

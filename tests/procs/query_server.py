@@ -5,10 +5,11 @@ sim_time recorded from ``env.unwrapped.data``) and keeps them in the reward serv
 :class:`reward_service.queries.QueryBook` (journal in a temporary folder), so leases, answers,
 refusals and the counts an ack reports are the service's, not a copy of them:
 
-- serves ``queries/next?labeler=ID&lease_s=S`` as the service does: one pending PreferenceQuery
-  leased to ID until ``lease_expires_ns``, or nothing when none is free; an error reply for a bad
-  labeler id or a lease_s outside (0, --max-lease]; a query is never leased to two labelers at
-  once, and an unanswered lease expires back into the queue;
+- serves ``queries/next/<ID>?lease_s=S`` as the service does: one pending PreferenceQuery
+  leased to ID for S seconds, cut to --max-lease, until ``lease_expires_ns``, or nothing when none
+  is free; an error reply for a bad labeler id, a ``labeler=`` parameter naming another one, or a
+  lease_s that is not a number > 0; a query is never leased to two labelers at once, and an
+  unanswered lease expires back into the queue;
 - with ``--wait-for-labelers N``, holds each labeler's pull (its latest, for up to HOLD_S) until
   N distinct labelers are pulling at once, then answers all of them together: a test's labelers
   each get a query from the first one, however far apart they started (a liveliness token is no
@@ -16,7 +17,8 @@ refusals and the counts an ack reports are the service's, not a copy of them:
 - answers every Label on ``labels/<id>`` with a LabelAck on ``acks/<id>`` built as the service
   builds it: accepted once per query id, from the labeler holding a live lease, SKIP included (a
   decline: not trainable, but an answer: it counts in ``labels_total``, the service's
-  ``answered``); refused with the QueryBook's reason otherwise.
+  ``answered``); refused with the QueryBook's reason otherwise (a label published by another
+  process than its labeler id's included).
 
 With ``--claim-env-id ID`` (repeatable) the first queries claim these env ids, one each (what a
 broken or hostile service might send). Prints ``ready`` once serving, one ``label ...`` line per Label and ``all answered`` when no
@@ -26,6 +28,7 @@ query is left.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -88,7 +91,7 @@ def make_queries(env_id: str, count: int, horizon: int, seed: int) -> list[S.Pre
 
 
 def parse_parameters(text: str) -> dict[str, str]:
-    """``labeler=ID&lease_s=S`` (zenoh's own separator ``;`` is accepted as well)."""
+    """``lease_s=S`` (zenoh's own separator ``;`` is accepted as well)."""
     return dict(parse_qsl(text.replace(";", "&")))
 
 
@@ -103,7 +106,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--budget", type=int, default=0, help="reported as budget_total")
     parser.add_argument("--lease", type=float, default=60.0, help="a lease without lease_s, s (lease_s)")
-    parser.add_argument("--max-lease", type=float, default=3600.0, help="cap on a lease, s (max_lease_s)")
+    parser.add_argument("--max-lease", type=float, default=900.0, help="cap on a lease, s (max_lease_s)")
     parser.add_argument("--wait-for-labelers", type=int, default=0,
                         help="serve no query until this many labelers are pulling at once")
     parser.add_argument("--claim-env-id", action="append", default=[],
@@ -119,7 +122,7 @@ def main() -> int:
             Bus(bus_config_from_args(args), args.run, role="reward-service", process_id=args.id) as bus:
         book = QueryBook(StateStore(state))
         book.add(made)
-        server = bus.serve(bus.topics.queries_next)
+        server = bus.serve(bus.topics.queries_next_all)
         labels = bus.subscribe(bus.topics.labels_all, S.Label, check=V.check_label)
         acks: dict[str, object] = {}
         print("ready", flush=True)
@@ -130,20 +133,22 @@ def main() -> int:
             # reward_service.service.RewardService._hand_out
             params = parse_parameters(str(request.parameters))
             try:
-                labeler = check_name("labeler", params.get("labeler", ""))
+                labeler = bus.topics.queries_next_labeler(str(request.key_expr))
+                if params.get("labeler", labeler) != labeler:
+                    raise ValueError(f"labeler={params['labeler']!r} does not match the key's labeler id {labeler!r}")
                 lease_s = float(params.get("lease_s") or args.lease)
-                if not 0 < lease_s <= args.max_lease:
-                    raise ValueError(f"lease_s must be in (0, {args.max_lease}], not {lease_s}")
+                if not (math.isfinite(lease_s) and lease_s > 0):
+                    raise ValueError(f"lease_s must be a number of seconds > 0, not {lease_s}")
             except ValueError as exc:
-                request.reply_err(f"queries/next needs parameters labeler=<id>&lease_s=<seconds>: {exc}".encode())
+                request.reply_err(f"queries/next/<labeler id>?lease_s=<seconds>: {exc}".encode())
             else:
-                leased = book.lease(labeler, lease_s)
+                leased = book.lease(labeler, min(lease_s, args.max_lease))
                 if leased is not None:
                     bus.reply(request, leased)
             request.drop()
 
         def hold(request) -> None:
-            labeler = parse_parameters(str(request.parameters)).get("labeler", "")
+            labeler = str(request.key_expr).rsplit("/", 1)[-1]
             if labeler in held:
                 held.pop(labeler)[0].drop()
             held[labeler] = (request, time.monotonic())
@@ -156,7 +161,7 @@ def main() -> int:
                 check_name("labeler id", topic_id)
             except ValueError:
                 return                                   # refused unacknowledged, as the service does
-            reason = book.answer(label, topic_id).refusal
+            reason = book.answer(label, topic_id, label.header.source_id).refusal
             ack = S.LabelAck(query_id=label.query_id, labeler_id=topic_id, accepted=not reason,
                              reason=reason, labels_total=book.answered, queue_length=book.queue_length,
                              budget_total=args.budget)

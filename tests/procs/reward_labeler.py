@@ -25,8 +25,8 @@ def main() -> int:
     with Bus(bus_config_from_args(args), args.run, role="labeler", process_id=args.id) as bus:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            got = bus.query(bus.topics.queries_next, S.PreferenceQuery,
-                            parameters=f"labeler={args.id}&lease_s={args.lease_s}", timeout=2)
+            got = bus.query(bus.topics.queries_next(args.id), S.PreferenceQuery,
+                            parameters=f"lease_s={args.lease_s}", timeout=2)
             if got:
                 print(json.dumps({"query_id": got[0].msg.query_id,
                                   "lease_expires_ns": got[0].msg.lease_expires_ns}), flush=True)
