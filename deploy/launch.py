@@ -54,6 +54,10 @@ from pbrl.bus import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml
 
 
+# never a password prompt; a link silent for 15 s is dead (ssh exits 255 and the role is restarted)
+SSH = ["ssh", "-o", "BatchMode=yes", "-o", "ServerAliveInterval=5", "-o", "ServerAliveCountMax=3"]
+
+
 @dataclass
 class RoleEntry:
     role: str = ""
@@ -107,7 +111,7 @@ def children(cluster: ClusterConfig, where: str) -> list[Child]:
         host = from_dict(HostEntry, host_values or {}, f"hosts.{host_name}")
         if host.ssh and host.exec:
             raise ConfigError(f"hosts.{host_name}: give ssh or exec, not both")
-        prefix = (["ssh", "-o", "BatchMode=yes", *map(str, host.ssh_options), host.ssh] if host.ssh
+        prefix = ([*SSH, *map(str, host.ssh_options), host.ssh] if host.ssh
                   else [str(a) for a in host.exec])
         for i, role_values in enumerate(host.roles):
             if isinstance(role_values, str):     # "- actor" is {role: actor}
@@ -180,7 +184,7 @@ def _host_of(endpoint: str) -> str:
     return address.strip("[]")
 
 
-def issue_certs(cluster: ClusterConfig, kids: list[Child]) -> Path:
+def issue_certs(cluster: ClusterConfig, kids: list[Child], supervisor_id: str = SUPERVISOR_ID) -> Path:
     """The run's CA and a certificate for every child and this command's supervisor, in the
     cluster's certs folder as seen from here; the router's names the hosts it is dialled by."""
     here = Path(cluster.certs_dir())
@@ -191,7 +195,7 @@ def issue_certs(cluster: ClusterConfig, kids: list[Child]) -> Path:
             raise ConfigError(f"{kid.name}: role {kid.role!r} has no certificate role; "
                               "give it one of " + ", ".join(C.ROLES) + " or say insecure: true")
         C.issue(here, kid.role, kid.name, router_names if kid.role == "router" else _page_names(kid))
-    C.issue(here, "supervisor", SUPERVISOR_ID)
+    C.issue(here, "supervisor", supervisor_id)
     return here
 
 

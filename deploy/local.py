@@ -10,7 +10,8 @@
 
 Starts a router on a unix socket in the run folder (runs/<run>/bus, the folder mode 0700: no other
 user of the host can join the run; ``local.port`` N listens on loopback TCP instead, open to every
-local user), the recorder, the reward service, the learner, the
+local user; ``local.secure`` runs it as ``pbrl launch`` does, over loopback TLS with a certificate
+per role and the router's access control), the recorder, the reward service, the learner, the
 labelers and the actors; shows their status until the learner has taken its steps, then stops
 everything in order (the recorder last, so the log is finished and indexed). A role that dies is
 restarted (``local.max_restarts`` times, with backoff); Ctrl-C stops the run cleanly.
@@ -38,7 +39,7 @@ from pathlib import Path
 
 import yaml
 
-from deploy.launch import ClusterConfig, children, supervise_cluster
+from deploy.launch import ClusterConfig, children, issue_certs, supervise_cluster
 from deploy.methods import METHODS
 from deploy.roles import config_sections
 from deploy.supervisor import Supervision
@@ -47,7 +48,7 @@ from learner.config import REWARDS
 from pbrl import envs
 from pbrl.bus import Bus
 from pbrl.config import ENV_SPEC, BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
-from pbrl.ports import wait_for_port, wait_for_socket
+from pbrl.ports import free_port, wait_for_port, wait_for_socket
 
 # a unix socket's path must fit sockaddr_un (108 bytes with its terminating NUL)
 MAX_SOCKET_PATH = 107
@@ -71,6 +72,8 @@ class LocalConfig(Supervision):
     seed: int = 0
     port: int = 0                   # 0: a unix socket in the run folder (private to this user);
                                     # N: loopback TCP port N, which any local user can join
+    secure: bool = False            # as pbrl launch: loopback TLS, a certificate per role in
+                                    # runs/<run>/certs and the router's access control
 
     def __post_init__(self):
         self.env = envs.key(self.env)
@@ -173,8 +176,9 @@ def _discrete_actions(env_key: str) -> bool:
 
 
 def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,
-            role_args: dict[str, list[str]]) -> ClusterConfig:
-    """The run as a one-host cluster description; ``role_args`` adds arguments to a role's command."""
+            role_args: dict[str, list[str]], certs: str = "") -> ClusterConfig:
+    """The run as a one-host cluster description; ``role_args`` adds arguments to a role's
+    command; ``certs``: the run's certificates folder (local.secure)."""
     learned = sections["learner"]["reward"] == "model"
     roles = [{"role": "router", "args": ["--listen", endpoint]},
              {"role": "recorder", "args": ["--out", str(run_dir / "log.mcap")]}]
@@ -197,9 +201,10 @@ def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,
     for entry in roles:
         entry["args"] = [*entry.get("args", []), *role_args.get(entry["role"], [])]
     supervision = {f.name: getattr(local, f.name) for f in fields(Supervision)}
-    # private by the run folder's mode (a unix socket) rather than by certificates
+    # private by the run folder's mode (a unix socket), or by certificates (local.secure)
     return ClusterConfig(run=local.run, connect=endpoint, config=str(run_dir / "config.yaml"),
-                         hosts={"local": {"roles": roles}}, insecure=True, **supervision)
+                         hosts={"local": {"roles": roles}}, insecure=not certs,
+                         certs=certs or ClusterConfig.certs, **supervision)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -274,7 +279,12 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
                           f"(or continue it with pbrl resume {run_dir / 'log.mcap'})")
     (run_dir / "labels").mkdir(parents=True, exist_ok=True)
     os.chmod(run_dir, 0o700)     # the socket, the config, the logs and the labels are this user's
-    if local.port:
+    certs = str(run_dir / "certs") if local.secure else ""
+    if local.secure:
+        port = local.port or free_port()
+        endpoint = f"tls/127.0.0.1:{port}"
+        wait = lambda: wait_for_port(port, local.start_timeout_s)  # noqa: E731
+    elif local.port:
         endpoint = f"tcp/127.0.0.1:{local.port}"
         print(f"pbrl local: listening on {endpoint}: any user of this host can join the run "
               "(leave local.port at 0 for a private unix socket)", flush=True)
@@ -288,11 +298,14 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
         socket_path.unlink(missing_ok=True)      # a socket left by a run that was killed
         endpoint = f"unixsock-stream/{socket_path}"
         wait = lambda: wait_for_socket(socket_path, local.start_timeout_s)  # noqa: E731
-    resolved = {"mode": "client", "connect": [endpoint], "local": asdict(local), **sections}
+    resolved = {"mode": "client", "connect": [endpoint], **({"certs": certs} if certs else {}),
+                "local": asdict(local), **sections}
     (run_dir / "config.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
 
-    description = cluster(local, sections, run_dir, endpoint, role_args or {})
+    description = cluster(local, sections, run_dir, endpoint, role_args or {}, certs)
     kids = children(description, str(run_dir / "config.yaml"))
+    if local.secure:
+        issue_certs(description, kids, supervisor_id="local")
     learner = sections["learner"]
     print(f"pbrl local: run {local.run} in {run_dir}: {learner['algo']} on {learner['env']}, "
           f"{learner['total_env_steps']:,} env steps, "
@@ -308,7 +321,7 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
             wait()
         except TimeoutError:
             raise RuntimeError(f"the router did not listen on {endpoint}: see {run_dir / 'logs' / 'router.log'}") from None
-        return Bus(BusConfig(connect=[endpoint]), local.run, "supervisor", "local")
+        return Bus(BusConfig(connect=[endpoint], certs=certs), local.run, "supervisor", "local")
 
     outcome, summary = supervise_cluster(description, kids, run_dir, open_bus, learner["total_env_steps"])
     report(local, run_dir, outcome, summary, learner)

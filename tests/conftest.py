@@ -163,11 +163,13 @@ def accepted_labels(run_dir: Path) -> int:
 
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory) -> Path:
-    """The run folder of one finished TINY preference run (pbrl local), shared by the tests that
-    only read its log."""
+    """The run folder of one finished TINY preference run (pbrl local with local.secure: every
+    flow through the router's access control), shared by the tests that only read its log."""
     runs = tmp_path_factory.mktemp("runs")
     done = subprocess.run([sys.executable, "-m", "pbrl.cli", "local", "--runs-dir", str(runs), "--run", "tiny",
-                           *TINY, "--method", "pebble", "--set", "reward_service.heldout_fraction=0.25"],
+                           *TINY, "--method", "pebble", "--set", "reward_service.heldout_fraction=0.25",
+                           # as pbrl launch runs: TLS, a certificate per role, the router's ACL
+                           "--set", "local.secure=true"],
                           cwd=REPO, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     (runs / "tiny" / "stdout.txt").write_text(done.stdout)
@@ -192,3 +194,22 @@ def tensorboard_scalars(log_dir: Path) -> dict[str, list[tuple[int, float]]]:
             for value in event.summary.value:
                 out.setdefault(value.tag, []).append((event.step, value.simple_value))
     return out
+
+
+def netns_unavailable() -> str:
+    """Why network namespaces cannot be made here ("" if they can): they need root."""
+    if os.geteuid() != 0:
+        return "network namespaces need root (ip netns add)"
+    name = f"pbrl-probe-{uuid.uuid4().hex[:6]}"
+    try:
+        subprocess.run(["ip", "netns", "add", name], check=True, capture_output=True)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        return f"ip netns add is not permitted here: {getattr(exc, 'stderr', exc)!r}"
+    subprocess.run(["ip", "netns", "del", name], capture_output=True)
+    return ""
+
+
+def ip(*args: str, ns: str | None = None) -> None:
+    """``ip ARGS``, inside network namespace ``ns`` when given."""
+    prefix = ["ip", "netns", "exec", ns] if ns else []
+    subprocess.run([*prefix, "ip", *args], check=True, capture_output=True)

@@ -13,34 +13,18 @@ from pathlib import Path
 import pytest
 import yaml
 
-from deploy.launch import load_cluster
+from conftest import ip, netns_unavailable
+from deploy.launch import SSH, load_cluster
 from pbrl.config import ConfigError
 from pbrl.logfile import LogReader
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _ip(*args: str, ns: str | None = None) -> None:
-    prefix = ["ip", "netns", "exec", ns] if ns else []
-    subprocess.run([*prefix, "ip", *args], check=True, capture_output=True)
-
-
-def _netns_unavailable() -> str:
-    if os.geteuid() != 0:
-        return "network namespaces need root (ip netns add)"
-    name = f"pbrl-probe-{uuid.uuid4().hex[:6]}"
-    try:
-        subprocess.run(["ip", "netns", "add", name], check=True, capture_output=True)
-    except (OSError, subprocess.CalledProcessError) as exc:
-        return f"ip netns add is not permitted here: {getattr(exc, 'stderr', exc)!r}"
-    subprocess.run(["ip", "netns", "del", name], capture_output=True)
-    return ""
-
-
 @pytest.fixture
 def two_hosts():
     """Namespaces hub (10.213.7.1) and edge (10.213.7.2) joined by one veth pair."""
-    reason = _netns_unavailable()
+    reason = netns_unavailable()
     if reason:
         pytest.skip(reason)
     tag = uuid.uuid4().hex[:6]
@@ -49,13 +33,13 @@ def two_hosts():
     for ns in (hub, edge):
         subprocess.run(["ip", "netns", "add", ns], check=True)
     try:
-        _ip("link", "add", vh, "type", "veth", "peer", "name", ve)
-        _ip("link", "set", vh, "netns", hub)
-        _ip("link", "set", ve, "netns", edge)
+        ip("link", "add", vh, "type", "veth", "peer", "name", ve)
+        ip("link", "set", vh, "netns", hub)
+        ip("link", "set", ve, "netns", edge)
         for ns, dev, addr in ((hub, vh, "10.213.7.1/24"), (edge, ve, "10.213.7.2/24")):
-            _ip("addr", "add", addr, "dev", dev, ns=ns)
-            _ip("link", "set", dev, "up", ns=ns)
-            _ip("link", "set", "lo", "up", ns=ns)
+            ip("addr", "add", addr, "dev", dev, ns=ns)
+            ip("link", "set", dev, "up", ns=ns)
+            ip("link", "set", "lo", "up", ns=ns)
         yield {"hub": hub, "edge": edge, "edge_dev": ve, "hub_addr": "10.213.7.1"}
     finally:
         for ns in (hub, edge):
@@ -112,9 +96,9 @@ def test_run_across_two_hosts_survives_a_link_going_down(procs, tmp_path, two_ho
         assert time.monotonic() < deadline, "no labels within 180 s:\n" + procs.output(launch)[-3000:]
         time.sleep(0.5)
 
-    _ip("link", "set", two_hosts["edge_dev"], "down", ns=two_hosts["edge"])
+    ip("link", "set", two_hosts["edge_dev"], "down", ns=two_hosts["edge"])
     time.sleep(6)
-    _ip("link", "set", two_hosts["edge_dev"], "up", ns=two_hosts["edge"])
+    ip("link", "set", two_hosts["edge_dev"], "up", ns=two_hosts["edge"])
     link_back_ns = time.time_ns()
 
     assert procs.wait(launch, 300) == 0, procs.output(launch)[-4000:]
@@ -156,7 +140,7 @@ def test_cluster_file_errors_name_the_problem(tmp_path):
     assert recorder.argv == ["record", "--run", "r1", "--connect", "tls/10.0.0.1:7447",
                              "--certs", "runs/r1/certs",
                              "--run-config", "deploy/run.yaml", "--out", "runs/r1/x.mcap"]
-    assert learner.final and learner.command("r1")[:4] == ["ssh", "-o", "BatchMode=yes", "pbrl@10.0.0.2"]
+    assert learner.final and learner.command("r1")[:8] == [*SSH, "pbrl@10.0.0.2"]
     assert "cd pbrl && exec env" in learner.command("r1")[-1]
 
 

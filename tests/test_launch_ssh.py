@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import free_port
+from conftest import free_port, ip, netns_unavailable
 
 REPO = Path(__file__).resolve().parents[1]
 SSHD = "/usr/sbin/sshd"
@@ -34,20 +34,7 @@ def _unavailable() -> str:
     for tool in ("ssh", "ssh-keygen", "ip"):
         if shutil.which(tool) is None:
             return f"{tool} is missing (apt-get install openssh-client iproute2)"
-    if os.geteuid() != 0:
-        return "network namespaces need root (ip netns add)"
-    name = f"pbrl-probe-{uuid.uuid4().hex[:6]}"
-    try:
-        subprocess.run(["ip", "netns", "add", name], check=True, capture_output=True)
-    except (OSError, subprocess.CalledProcessError) as exc:
-        return f"ip netns add is not permitted here: {getattr(exc, 'stderr', exc)!r}"
-    subprocess.run(["ip", "netns", "del", name], capture_output=True)
-    return ""
-
-
-def _ip(*args: str, ns: str | None = None) -> None:
-    prefix = ["ip", "netns", "exec", ns] if ns else []
-    subprocess.run([*prefix, "ip", *args], check=True, capture_output=True)
+    return netns_unavailable()
 
 
 def ns_pids(ns: str) -> set[int]:
@@ -101,13 +88,13 @@ def ssh_host(tmp_path, run_id):
     try:
         for ns in (hub, remote):
             subprocess.run(["ip", "netns", "add", ns], check=True, capture_output=True)
-        _ip("link", "add", vh, "type", "veth", "peer", "name", vr)
-        _ip("link", "set", vh, "netns", hub)
-        _ip("link", "set", vr, "netns", remote)
+        ip("link", "add", vh, "type", "veth", "peer", "name", vr)
+        ip("link", "set", vh, "netns", hub)
+        ip("link", "set", vr, "netns", remote)
         for ns, dev, addr in ((hub, vh, HUB_ADDR), (remote, vr, REMOTE_ADDR)):
-            _ip("addr", "add", f"{addr}/24", "dev", dev, ns=ns)
-            _ip("link", "set", dev, "up", ns=ns)
-            _ip("link", "set", "lo", "up", ns=ns)
+            ip("addr", "add", f"{addr}/24", "dev", dev, ns=ns)
+            ip("link", "set", dev, "up", ns=ns)
+            ip("link", "set", "lo", "up", ns=ns)
         sshd_log = keys / "sshd.log"
         with open(sshd_log, "wb") as out:
             sshd = subprocess.Popen(["ip", "netns", "exec", remote, SSHD, "-D", "-e", "-f", str(config)],
@@ -152,14 +139,16 @@ def ssh_host(tmp_path, run_id):
 
 
 def write_cluster(tmp_path: Path, run_id: str, host: dict, roles: list[dict], router_on: str = "remote",
-                  **settings) -> Path:
+                  secure: bool = False, **settings) -> Path:
     """A cluster file: the router on the remote host (or in the hub, where launch runs), ``roles``
-    on the remote host over ssh."""
-    endpoint = f"tcp/{REMOTE_ADDR if router_on == 'remote' else HUB_ADDR}:{free_port()}"
+    on the remote host over ssh; ``secure``: per-role certificates (sent over ssh) and the ACL."""
+    scheme = "tls" if secure else "tcp"
+    endpoint = f"{scheme}/{REMOTE_ADDR if router_on == 'remote' else HUB_ADDR}:{free_port()}"
     router = {"role": "router", "args": ["--listen", endpoint]}
     remote = {"ssh": host["dest"], "ssh_options": host["options"], "workdir": str(REPO),
               "python": sys.executable, "roles": ([router] if router_on == "remote" else []) + roles}
-    cluster = {"run": run_id, "connect": endpoint, "insecure": True, "restart_backoff_s": 0.2,
+    security = {"certs": str(tmp_path / "certs")} if secure else {"insecure": True}
+    cluster = {"run": run_id, "connect": endpoint, **security, "restart_backoff_s": 0.2,
                "start_timeout_s": 30, "hosts": {"hub": {"roles": [router] if router_on == "hub" else []},
                                                 "remote": remote}, **settings}
     path = tmp_path / "cluster.yaml"
@@ -250,10 +239,11 @@ LABELER_STOPPED = "labeler-oracle (oracle): sent 0"   # its last words, once SIG
 
 @pytest.mark.timeout(90)
 def test_roles_run_on_the_remote_host_and_their_output_comes_back(ssh_host, procs, tmp_path, run_id):
+    """With the secure default: the certificates go over ssh, the router runs its ACL."""
     # actor-0: 256 random steps (the chunks its first window allows), then it exits 0: the run ends
     actor = {"role": "actor", "id": "actor-0", "final": True,
              "args": ["--env", "Pendulum-v1", "--seed-steps", "256", "--max-steps", "256"]}
-    cluster = write_cluster(tmp_path, run_id, ssh_host, [actor])
+    cluster = write_cluster(tmp_path, run_id, ssh_host, [actor], secure=True)
     logs = tmp_path / "out" / "logs"
     launch = start_launch(procs, ssh_host, cluster, tmp_path / "out")
     seen: dict[str, int] = {}
@@ -275,7 +265,9 @@ def test_roles_run_on_the_remote_host_and_their_output_comes_back(ssh_host, proc
         log = (logs / f"{name}.log").read_text(errors="replace")
         assert log.startswith("--- ") and " start ssh -o BatchMode=yes " in log.splitlines()[0], log
         assert log.count("--- ") == 1 and "ssh: " not in log, log   # one start; ssh had nothing to say
-    assert said(logs / "router.log", LISTENING) == 1     # the router's stdout, naming the remote address
+    # the router's stdout, naming the remote address; its ACL made from the certificates sent
+    assert said(logs / "router.log", LISTENING.replace("tcp/", "tls/")) == 1
+    assert said(logs / "router.log", "(access control: 2 identities)") == 1   # actor-0, launch
     assert actor_joined(logs)                            # the actor's stderr (its logging)
     # the end of the run stopped the router there; nothing of the run is left on the remote host
     wait_until(lambda: not run_pids(ssh_host, run_id), 10, "the run's remote processes to go")

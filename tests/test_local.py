@@ -45,6 +45,8 @@ def test_local_run_finishes_records_everything_and_beats_random(tiny_run):
     out = (run_dir / "stdout.txt").read_text()
     assert "run tiny: finished" in out, out[-3000:]
     assert f"run folder: {run_dir}" in out
+    # local.secure: every flow below went through the router's access control
+    assert "access control: 7 identities" in (run_dir / "logs" / "router.log").read_text()
     random_line = re.search(r"for reference, Pendulum-v1 at 7,000 env steps: random policy (-[\d,.]+)", out)
     assert random_line, out[-2000:]
     # the evaluator measured it on its evaluation episodes: the same figure as the test's own

@@ -18,6 +18,7 @@ import yaml
 
 from conftest import child_pid, free_port, wait_for
 from deploy import sweep as SW
+from deploy.launch import SSH
 from pbrl import schema as S
 from pbrl import stats
 from pbrl.config import ConfigError
@@ -203,7 +204,7 @@ def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
     actors = [by_name["actor-0"], by_name["actor-1"]]
     assert [a.argv[a.argv.index("--seed") + 1] for a in actors] == ["100", "101"]
     assert all(a.argv.count("--seed") == 1 for a in actors)
-    assert actors[0].command("x")[:4] == ["ssh", "-o", "BatchMode=yes", "pbrl@10.0.0.2"]
+    assert actors[0].command("x")[:8] == [*SSH, "pbrl@10.0.0.2"]
     config = yaml.safe_load(launch.files["config.yaml"])
     assert config["learner"]["sac"]["lr"] == 0.001 and config["connect"] == ["tls/10.0.0.1:7447"]
 
