@@ -1,5 +1,6 @@
-"""bench/throughput.py and bench/scaling.py run at --quick and report their figures as JSON (the
-figures' values are the benchmarks' business, not these tests')."""
+"""bench/throughput.py, bench/scaling.py and bench/transport_security.py run at --quick and
+report their figures as JSON (the figures' values are the benchmarks' business, not these
+tests')."""
 
 from __future__ import annotations
 
@@ -60,3 +61,11 @@ def test_scaling_quick_reports_json(tmp_path):
     assert (r["netns"] is not None) != bool(r["netns_skipped"])
     if r["netns"] is not None:
         assert [row["actors"] for row in r["netns"]] == [1]
+
+
+@pytest.mark.timeout(120)
+def test_transport_security_quick_reports_both_sides(tmp_path):
+    r = run_bench("transport_security", tmp_path)
+    for side in ("plain", "secure"):
+        assert r[side]["messages"] > 0 and r[side]["cpu_s_per_1k_messages"] > 0
+    assert r["cpu_ratio_secure_over_plain"] > 0 and r["rate_ratio_secure_over_plain"] > 0
