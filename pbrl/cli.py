@@ -28,6 +28,8 @@ COMMANDS = {
     "record": ("pbrl.recorder:main", "record every message of a run to an MCAP file"),
     "replay": ("pbrl.replay:main", "play a recorded run back onto the bus under a new run id"),
     "offline reward": ("reward_service.offline:main", "refit the reward ensemble from the logged labels"),
+    "offline import": ("pbrl.offline_import:main",
+                       "import a Minari data set as a log, or preference labels into a log"),
     "offline policy": ("learner.offline:main",
                        "train a policy offline (IQL or CQL) on the logged transitions"),
     "tensorboard": ("deploy.tensorboard:main",
