@@ -191,9 +191,6 @@ def issue_certs(cluster: ClusterConfig, kids: list[Child], supervisor_id: str = 
     C.init(here)
     router_names = sorted({_host_of(e) for e in (cluster.connect, cluster.monitor_connect) if e})
     for kid in kids:
-        if kid.role not in C.ROLES:
-            raise ConfigError(f"{kid.name}: role {kid.role!r} has no certificate role; "
-                              "give it one of " + ", ".join(C.ROLES) + " or say insecure: true")
         C.issue(here, kid.role, kid.name, router_names if kid.role == "router" else _page_names(kid))
     C.issue(here, "supervisor", supervisor_id)
     return here
@@ -206,7 +203,7 @@ def _page_names(kid: Child) -> list[str]:
         return []
     host = kid.argv[kid.argv.index("--host") + 1]
     if host in ("0.0.0.0", "::", ""):
-        if kid.prefix and Path(kid.prefix[0]).name == "ssh":
+        if kid.over_ssh:
             return [kid.prefix[-1].rpartition("@")[2]]
         return []
     return [] if host in ("127.0.0.1", "localhost", "::1") else [host]
