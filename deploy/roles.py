@@ -37,9 +37,11 @@ ROLES = {
                     section="learner", config_class="learner.config:LearnerConfig"),
     # reads the learner's section (learner.config.EvaluatorConfig: env, seed, reward, eval_every_steps,
     # eval_episodes); exits after the learner's final policy: the run ends when both have finished.
-    # It starts before the learner, so it has subscribed before the actors (which wait for the
-    # learner) take a step: the first policy it evaluates is the untrained one.
-    "evaluator": Role("evaluator", start_order=2, stop_order=1, final=True),
+    # The learner starts once it holds its token, which it declares once subscribed: it has then
+    # subscribed before the actors (which wait for the learner) take a step, so the first policy it
+    # evaluates is the untrained one, and no final policy can be put before it listens (a learner
+    # that finished in seconds under load once left it waiting for a policy that had gone by).
+    "evaluator": Role("evaluator", start_order=2, stop_order=1, waits_alive=True, final=True),
     "labeler": Role("labeler", start_order=4, stop_order=0,
                     section="labeler", config_class="labeler.config:LabelerConfig"),
     "actor": Role("actor", start_order=5, stop_order=0,

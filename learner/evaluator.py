@@ -201,8 +201,12 @@ def main(argv: list[str]) -> int:
     values.update({k: v for k, v in {"env": args.env, "seed": args.seed}.items() if v is not None})
     cfg = EvaluatorConfig.from_learner_section(values)
     stop = StopSignal()
-    with Bus(bus_config_from_args(args), args.run, role="evaluator", process_id=args.id) as bus:
+    # announced once subscribed: the supervisor starts the learner only then (deploy/roles.py), so
+    # a learner that finishes fast cannot put its final policy before the evaluator listens
+    with Bus(bus_config_from_args(args), args.run, role="evaluator", process_id=args.id,
+             announce=False) as bus:
         evaluator = Evaluator(bus, cfg)
+        bus.announce()
         try:
             evaluator.run(stop)
         except BusClosed:

@@ -7,6 +7,10 @@
   members and sizes, seeded) that never sees a label; what a preference run is compared with to
   show what its labels bought.
 
+A Preference Transformer (pbrl.preference_transformer; offline refits) rewards a step given the
+steps before it in its episode: :func:`label_with` then needs each transition's episode,
+``episode`` and ``episode_step`` (:func:`add_episode_keys`), and runs every step's window.
+
 A labeled transition also keeps the ensemble's std (``reward_std``), RUNE's exploration bonus. Each transition keeps the version that labeled it
   (``reward_version``; 0 = not labeled yet, reward 0) so that a newer model can relabel it:
   the whole replay buffer at once when the version arrives (``relabel: buffer``, PEBBLE) or each
@@ -18,12 +22,14 @@ from __future__ import annotations
 import logging
 import math
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 
 from pbrl import schema as S
 from pbrl import validate as V
 from pbrl.bus import Bus
+from pbrl.preference_transformer import PreferenceTransformerEnsemble, episode_key, episode_windows, window_rewards
 from pbrl.reward_nets import RewardEnsemble
 
 log = logging.getLogger(__name__)
@@ -106,9 +112,27 @@ class UntrainedReward(RewardModelSource):
         return False
 
 
-def label_with(model: RewardEnsemble, td: TensorDict) -> TensorDict:
+EPISODE_KEYS = ("episode", "episode_step")
+
+
+def add_episode_keys(td: TensorDict, chunk: S.TrajectoryChunk) -> TensorDict:
+    """Add ``episode`` (int64 [T], a key of the step's episode unique across the run:
+    pbrl.preference_transformer.episode_key) and ``episode_step`` (int64 [T]) to the transitions
+    ``td`` made from ``chunk`` (learner.transitions.chunk_to_transitions)."""
+    episode_ids = S.unpack(chunk.episode_id, "episode_id")
+    td["episode"] = torch.from_numpy(episode_key(chunk.header.source_id, chunk.header.incarnation,
+                                                 chunk.env_index, episode_ids))
+    td["episode_step"] = torch.from_numpy(S.unpack(chunk.episode_step, "episode_step").astype(np.int64))
+    return td
+
+
+def label_with(model: RewardEnsemble | PreferenceTransformerEnsemble, td: TensorDict) -> TensorDict:
     """Set next.reward of transitions [N] to the model's reward (its normalised ensemble mean) and
-    reward_std to the members' std (RUNE's bonus, before its β)."""
+    reward_std to the members' std (RUNE's bonus, before its β). A Preference Transformer rewards
+    each step on the window of up to max_length steps of its episode that ends at it, found from
+    the transitions' ``episode`` and ``episode_step`` (in any order; :func:`add_episode_keys`)."""
+    if isinstance(model, PreferenceTransformerEnsemble):
+        return _label_with_windows(model, td)
     means, stds = [], []
     for start in range(0, td.shape[0], RELABEL_BATCH):
         part = td[start:start + RELABEL_BATCH]
@@ -119,6 +143,24 @@ def label_with(model: RewardEnsemble, td: TensorDict) -> TensorDict:
     td["next", "reward"] = torch.cat(means).unsqueeze(-1).to(reward.device, reward.dtype)
     if "reward_std" in td.keys():
         td["reward_std"] = torch.cat(stds).to(td["reward_std"].device, td["reward_std"].dtype)
+    return td
+
+
+def _label_with_windows(model: PreferenceTransformerEnsemble, td: TensorDict) -> TensorDict:
+    missing = [k for k in EPISODE_KEYS if k not in td.keys()]
+    if missing:
+        raise ValueError(f"transitions lack {', '.join(missing)}: a Preference Transformer rewards a step given "
+                         "the steps before it in its episode, so relabeling needs each transition's episode "
+                         "(learner.rewards.add_episode_keys on each chunk's transitions)")
+    windows = episode_windows(td["episode"].cpu().numpy(), td["episode_step"].cpu().numpy(), model.max_length)
+    inputs = model.inputs(td["observation"].cpu(), None if model.state_only else td["action"].cpu())
+    members = window_rewards(model, inputs, windows)
+    mean = members.mean(0)
+    std = (members - mean).square().mean(0).sqrt()   # the population std, as RewardEnsemble.predict's
+    reward = td["next", "reward"]
+    td["next", "reward"] = mean.unsqueeze(-1).to(reward.device, reward.dtype)
+    if "reward_std" in td.keys():
+        td["reward_std"] = std.to(td["reward_std"].device, td["reward_std"].dtype)
     return td
 
 

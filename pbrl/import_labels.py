@@ -508,51 +508,82 @@ def import_labels(file: str | Path, log: str | Path, annotator: str | None = Non
                            f"{log}: " + "; ".join(problems[:5]) + (" ..." if len(problems) > 5 else "") + hint)
     if not keep:
         raise LabelImportError(f"{file}: every pair crosses an episode boundary: nothing to import")
-    env_ids = {steps.env_id[int(np.searchsorted(steps.chunk_start, s, side='right')) - 1]
-               for i in keep for s in (pairs.first[i], pairs.second[i])}
+    env_id = env_of(steps, [int(s) for i in keep for s in (pairs.first[i], pairs.second[i])], file)
+    queries = [query_at(steps, f"{annotator}-{n:07d}", int(pairs.first[i]), int(pairs.second[i]), H,
+                        env_id, ACQUISITION) for n, i in enumerate(keep)]
+    choices = [int(pairs.choice[i]) for i in keep]
+    digest = hashlib.sha256(Path(file).read_bytes()).hexdigest()
+    path = write_labeled_queries(log, steps, queries, choices, annotator, TEACHER, {
+        "kind": "labels", "file": str(file), "sha256": digest, "annotator": annotator,
+        "pairs": len(keep), "segment_length": H, "dropped_crossing": dropped},
+        "pbrl offline import labels", again="this file was imported")
+    return {"segment": str(path), "run_id": steps.run_id, "annotator": annotator,
+            "queries": len(keep), "labels": len(keep), "dropped_crossing": dropped,
+            "segment_length": H, "steps": len(steps), "choices": choice_counts(choices), "env_id": env_id}
+
+
+def env_of(steps: LogSteps, starts: list[int], what) -> str:
+    """The one env id of the chunks holding ``starts``; several are refused."""
+    env_ids = {steps.env_id[int(np.searchsorted(steps.chunk_start, s, side="right")) - 1] for s in starts}
     if len(env_ids) > 1:
-        raise LabelImportError(f"{file}: the pairs' segments come from several environments ({sorted(env_ids)})")
-    env_id = env_ids.pop()
-    qids = [f"{annotator}-{n:07d}" for n in range(len(keep))]
+        raise LabelImportError(f"{what}: the pairs' segments come from several environments ({sorted(env_ids)})")
+    return env_ids.pop()
+
+
+def query_at(steps: LogSteps, query_id: str, first: int, second: int, H: int, env_id: str,
+             acquisition: str) -> PreferenceQuery:
+    """The query of the segments [first, first + H) and [second, second + H) of the log's steps."""
+    query = PreferenceQuery(query_id=query_id, model_version=0, acquisition=acquisition, score=0.0,
+                            env_id=env_id)
+    query.left.CopyFrom(segment_at(steps, first, H))
+    query.right.CopyFrom(segment_at(steps, second, H))
+    return query
+
+
+def choice_counts(choices: list[int]) -> dict[str, int]:
+    counts = {name: 0 for name in WORDS}
+    for c in choices:
+        counts[CHOICE_NAMES[c]] += 1
+    return counts
+
+
+def write_labeled_queries(log: str | Path, steps: LogSteps, queries: list[PreferenceQuery],
+                          choices: list[int], annotator: str, teacher: str, about: dict,
+                          recorder: str, again: str) -> Path:
+    """Write ``queries`` with their answers ``choices`` as what a live run logs for them
+    (queries/issued, labels/<annotator> with the annotator as source, accepted acks) into a new
+    segment of the log, under a temporary name renamed into place; returns the segment's path.
+    ``about`` goes into the segment's pbrl.import metadata; ``again`` says, in a refusal, what
+    already wrote these query ids."""
+    H = len(unpack(queries[0].left.env_reward, "env_reward"))
     existing, lengths = _existing_queries(log)
     if lengths - {H}:
         raise LabelImportError(
             f"{log} holds queries of segments of {', '.join(map(str, sorted(lengths)))} steps and these "
-            f"are of {H}: `pbrl offline reward` fits one segment length; import labels of "
-            f"{min(lengths)}-step segments into this log, or these into a log without queries")
-    taken = existing & set(qids)
+            f"are of {H}: `pbrl offline reward` fits one segment length; label "
+            f"{min(lengths)}-step segments in this log, or these in a log without queries")
+    taken = existing & {q.query_id for q in queries}
     if taken:
-        raise LabelImportError(f"{log} already has queries {sorted(taken)[0]}...: this file was imported "
-                           f"with the annotator {annotator!r} before; pass another --annotator to "
-                           "import it again")
-
+        raise LabelImportError(f"{log} already has queries {sorted(taken)[0]}...: {again} with the "
+                               f"annotator {annotator!r} before; pass another --annotator to do it again")
     index, path = next_segment(log)
     tmp = path.with_name(path.name + ".importing")   # not a segment name: readers ignore it
     if tmp.exists():
         tmp.unlink()                                  # what an interrupted import left
     prefix = f"{ROOT}/{steps.run_id}/"
     incarnation = new_incarnation()
-    digest = hashlib.sha256(Path(file).read_bytes()).hexdigest()
     writer = LogWriter(tmp, reserve=None)
-    counts = {name: 0 for name in WORDS}
     try:
         writer.metadata("pbrl.run", {
             "run_id": steps.run_id, "started_ns": time.time_ns(), "host": socket.gethostname(),
-            "recorder": "pbrl offline import labels", "segment": index, "incarnation": incarnation,
+            "recorder": recorder, "segment": index, "incarnation": incarnation,
         })
-        writer.metadata("pbrl.import", {"kind": "labels", "file": str(file), "sha256": digest,
-                                        "annotator": annotator, "pairs": len(keep),
-                                        "segment_length": H, "dropped_crossing": dropped})
+        writer.metadata("pbrl.import", about)
         log_time = max(time.time_ns(), steps.end_ns + 1)
-        for n, (i, qid) in enumerate(zip(keep, qids)):
-            query = PreferenceQuery(query_id=qid, model_version=0, acquisition=ACQUISITION,
-                                    score=0.0, env_id=env_id)
-            query.left.CopyFrom(segment_at(steps, int(pairs.first[i]), H))
-            query.right.CopyFrom(segment_at(steps, int(pairs.second[i]), H))
-            label = Label(query_id=qid, labeler_id=annotator, teacher=TEACHER,
-                          choice=pairs.choice[i], model_version=0)
-            ack = LabelAck(query_id=qid, labeler_id=annotator, accepted=True, labels_total=n + 1)
-            counts[CHOICE_NAMES[pairs.choice[i]]] += 1
+        for n, (query, choice) in enumerate(zip(queries, choices)):
+            label = Label(query_id=query.query_id, labeler_id=annotator, teacher=teacher,
+                          choice=choice, model_version=0)
+            ack = LabelAck(query_id=query.query_id, labeler_id=annotator, accepted=True, labels_total=n + 1)
             for topic, msg, source in (("queries/issued", query, SERVICE_SOURCE),
                                        (f"labels/{annotator}", label, annotator),
                                        (f"acks/{annotator}", ack, SERVICE_SOURCE)):
@@ -561,16 +592,14 @@ def import_labels(file: str | Path, log: str | Path, annotator: str | None = Non
                 log_time += 1
         writer.finish()
         if path.exists():
-            raise LabelImportError(f"{path} appeared while importing: another writer is at this log; "
-                               "run the import again when it is done")
+            raise LabelImportError(f"{path} appeared while writing: another writer is at this log; "
+                                   "run the command again when it is done")
         os.rename(tmp, path)
     except BaseException:
         writer.finish()
         tmp.unlink(missing_ok=True)
         raise
-    return {"segment": str(path), "run_id": steps.run_id, "annotator": annotator,
-            "queries": len(keep), "labels": len(keep), "dropped_crossing": dropped,
-            "segment_length": H, "steps": len(steps), "choices": counts, "env_id": env_id}
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:

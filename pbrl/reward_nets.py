@@ -20,6 +20,9 @@ results back on the inputs' device (the CPU for numpy), :meth:`~RewardEnsemble.r
 :meth:`~RewardEnsemble.segment_returns` on the model's. Snapshots are always CPU tensors, whatever
 device wrote them. Without gradients (``torch.no_grad``) :meth:`~RewardEnsemble.raw` takes an
 evaluation path that allocates nothing per row block on the CPU (see :meth:`_evaluate`).
+
+A snapshot may also hold a Preference Transformer (pbrl.preference_transformer, offline refits):
+:func:`model_from_snapshot` rebuilds whichever kind its spec names.
 """
 
 from __future__ import annotations
@@ -56,6 +59,30 @@ def flat_inputs(obs, act, state_only: bool, lead: int = 1) -> Tensor:
         return o
     a = _tensor(act)
     return torch.cat([o, a.reshape(*lead_shape, math.prod(a.shape[lead:])).to(torch.float32)], dim=-1)
+
+
+def checked_inputs(obs, act, lead: int, obs_dim: int, act_dim: int, state_only: bool) -> Tensor:
+    """:func:`flat_inputs` of a model of these sizes, after checking obs and act against them;
+    raises ValueError naming the problem."""
+    o = _tensor(obs)
+    if o.dim() < lead:
+        raise ValueError(f"obs has shape {list(o.shape)}: expected {lead} batch dim(s) then the observation")
+    lead_shape, step_shape = o.shape[:lead], list(o.shape[lead:])
+    if math.prod(step_shape) != obs_dim:
+        raise ValueError(f"observation size {math.prod(step_shape)} (shape {step_shape}) "
+                         f"does not match this reward model's obs_dim {obs_dim}")
+    if state_only:
+        return flat_inputs(o, None, True, lead)
+    a = None if act is None else _tensor(act)
+    if a is None or (a.numel() == 0 and o.numel() > 0):
+        raise ValueError(f"this reward model is r̂(s,a): send actions [batch, {act_dim}] with the observations")
+    if tuple(a.shape[:lead]) != tuple(lead_shape):
+        raise ValueError(f"actions have batch shape {list(a.shape[:lead])} but observations "
+                         f"{list(lead_shape)}: send one action per observation")
+    if math.prod(a.shape[lead:]) != act_dim:
+        raise ValueError(f"action size {math.prod(a.shape[lead:])} does not match this reward model's "
+                         f"act_dim {act_dim}")
+    return flat_inputs(o, a, False, lead)
 
 
 class RewardEnsemble(nn.Module):
@@ -132,25 +159,7 @@ class RewardEnsemble(nn.Module):
         [*lead_shape, *act_shape] (``lead`` leading dims are kept, the rest flattened).
 
         Raises ValueError naming the problem when a size does not match this model."""
-        o = _tensor(obs)
-        if o.dim() < lead:
-            raise ValueError(f"obs has shape {list(o.shape)}: expected {lead} batch dim(s) then the observation")
-        lead_shape, step_shape = o.shape[:lead], list(o.shape[lead:])
-        if math.prod(step_shape) != self.obs_dim:
-            raise ValueError(f"observation size {math.prod(step_shape)} (shape {step_shape}) "
-                             f"does not match this reward model's obs_dim {self.obs_dim}")
-        if self.state_only:
-            return flat_inputs(o, None, True, lead)
-        a = None if act is None else _tensor(act)
-        if a is None or (a.numel() == 0 and o.numel() > 0):
-            raise ValueError(f"this reward model is r̂(s,a): send actions [batch, {self.act_dim}] with the observations")
-        if tuple(a.shape[:lead]) != tuple(lead_shape):
-            raise ValueError(f"actions have batch shape {list(a.shape[:lead])} but observations "
-                             f"{list(lead_shape)}: send one action per observation")
-        if math.prod(a.shape[lead:]) != self.act_dim:
-            raise ValueError(f"action size {math.prod(a.shape[lead:])} does not match this reward model's "
-                             f"act_dim {self.act_dim}")
-        return flat_inputs(o, a, False, lead)
+        return checked_inputs(obs, act, lead, self.obs_dim, self.act_dim, self.state_only)
 
     def raw(self, x: Tensor) -> Tensor:
         """Unnormalised rewards on the model's device. x: [M, input_dim] (every member sees the same
@@ -248,11 +257,19 @@ class RewardEnsemble(nn.Module):
                 ws = torch.empty(size, device=device)
         return ws
 
-    def segment_returns(self, x: Tensor) -> Tensor:
-        """Undiscounted raw returns. x: [N, H, input_dim] or [K, N, H, input_dim] -> [K, N]."""
+    def step_rewards(self, x: Tensor) -> Tensor:
+        """Raw per-step rewards of segments. x: [N, H, input_dim] or [K, N, H, input_dim] -> [K, N, H]."""
         *lead, steps, dim = x.shape
         flat = x.reshape(*lead[:-1], lead[-1] * steps, dim)
-        return self.raw(flat).reshape(self.members, lead[-1], steps).sum(-1)
+        return self.raw(flat).reshape(self.members, lead[-1], steps)
+
+    def segment_returns(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Undiscounted raw returns. x: [N, H, input_dim] or [K, N, H, input_dim] -> [K, N];
+        with ``mask`` ([N, H] or [K, N, H] bool) the sum over the steps where it is True."""
+        per_step = self.step_rewards(x)
+        if mask is not None:
+            per_step = per_step * mask.to(per_step.dtype)
+        return per_step.sum(-1)
 
     @torch.no_grad()
     def predict(self, obs, act=None) -> tuple[Tensor, Tensor, Tensor]:
@@ -285,30 +302,60 @@ class RewardEnsemble(nn.Module):
     def from_snapshot(cls, msg: RewardModelSnapshot, device: torch.device | str | None = None) -> "RewardEnsemble":
         """Rebuild a published model (on ``device``, default the CPU); raises ValueError if the
         snapshot does not describe one."""
-        try:
-            spec = json.loads(msg.spec_json)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"reward model snapshot v{msg.version}: spec_json is not JSON ({exc})") from None
-        if spec.get("kind") != SPEC_KIND:
-            raise ValueError(f"reward model snapshot v{msg.version} is of kind {spec.get('kind')!r}, "
-                             f"this pbrl reads {SPEC_KIND!r}")
+        spec = snapshot_spec(msg, SPEC_KIND)
         model = cls(spec["obs_dim"], spec["act_dim"], spec["members"], spec["hidden"], spec["state_only"])
-        tensors = unpack_named(msg.tensors, "reward/model")
-        expected = model.state_dict()
-        if set(tensors) != set(expected):
-            raise ValueError(f"reward model snapshot v{msg.version}: tensors {sorted(tensors)} do not "
-                             f"match the spec's {sorted(expected)}")
-        for name, value in tensors.items():
-            if tuple(value.shape) != tuple(expected[name].shape):
-                raise ValueError(f"reward model snapshot v{msg.version}: {name} has shape "
-                                 f"{list(value.shape)}, the spec needs {list(expected[name].shape)}")
-        model.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in tensors.items()})
-        if not (msg.norm_std > 0 and math.isfinite(msg.norm_std) and math.isfinite(msg.norm_mean)):
-            raise ValueError(f"reward model snapshot v{msg.version}: normaliser "
-                             f"({msg.norm_mean}, {msg.norm_std}) is not usable")
-        model.version = int(msg.version)
-        model.norm_mean = float(msg.norm_mean)
-        model.norm_std = float(msg.norm_std)
-        model.num_labels = int(msg.num_labels)
-        model.heldout_accuracy = float(msg.heldout_accuracy)
+        load_snapshot(model, msg)
         return model if device is None else model.to(device)
+
+
+def snapshot_spec(msg: RewardModelSnapshot, kind: str) -> dict:
+    """The spec of a snapshot that must be of ``kind``; raises ValueError otherwise."""
+    try:
+        spec = json.loads(msg.spec_json)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"reward model snapshot v{msg.version}: spec_json is not JSON ({exc})") from None
+    if not isinstance(spec, dict) or spec.get("kind") != kind:
+        got = spec.get("kind") if isinstance(spec, dict) else None
+        raise ValueError(f"reward model snapshot v{msg.version} is of kind {got!r}, this pbrl reads {kind!r}")
+    return spec
+
+
+def load_snapshot(model: nn.Module, msg: RewardModelSnapshot) -> None:
+    """Load a snapshot's tensors and bookkeeping (version, normaliser, labels, held-out accuracy)
+    into ``model``, built from its spec; raises ValueError when they do not fit it."""
+    tensors = unpack_named(msg.tensors, "reward/model")
+    expected = model.state_dict()
+    if set(tensors) != set(expected):
+        raise ValueError(f"reward model snapshot v{msg.version}: tensors {sorted(tensors)} do not "
+                         f"match the spec's {sorted(expected)}")
+    for name, value in tensors.items():
+        if tuple(value.shape) != tuple(expected[name].shape):
+            raise ValueError(f"reward model snapshot v{msg.version}: {name} has shape "
+                             f"{list(value.shape)}, the spec needs {list(expected[name].shape)}")
+    model.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in tensors.items()})
+    if not (msg.norm_std > 0 and math.isfinite(msg.norm_std) and math.isfinite(msg.norm_mean)):
+        raise ValueError(f"reward model snapshot v{msg.version}: normaliser "
+                         f"({msg.norm_mean}, {msg.norm_std}) is not usable")
+    model.version = int(msg.version)
+    model.norm_mean = float(msg.norm_mean)
+    model.norm_std = float(msg.norm_std)
+    model.num_labels = int(msg.num_labels)
+    model.heldout_accuracy = float(msg.heldout_accuracy)
+
+
+def model_from_snapshot(msg: RewardModelSnapshot, device: torch.device | str | None = None):
+    """Rebuild whichever reward model a snapshot describes, by its spec's kind: a
+    :class:`RewardEnsemble` or a :class:`~pbrl.preference_transformer.PreferenceTransformerEnsemble`
+    (offline refits only: the bus carries MLP ensembles). Raises ValueError for any other kind."""
+    from pbrl.preference_transformer import SPEC_KIND as TRANSFORMER_KIND, PreferenceTransformerEnsemble
+
+    try:
+        kind = json.loads(msg.spec_json).get("kind")
+    except (json.JSONDecodeError, AttributeError):
+        kind = None    # from_snapshot names the problem
+    if kind == TRANSFORMER_KIND:
+        return PreferenceTransformerEnsemble.from_snapshot(msg, device)
+    if kind not in (None, SPEC_KIND):
+        raise ValueError(f"reward model snapshot v{msg.version} is of kind {kind!r}, this pbrl reads "
+                         f"{SPEC_KIND!r} or {TRANSFORMER_KIND!r}")
+    return RewardEnsemble.from_snapshot(msg, device)

@@ -13,6 +13,7 @@ from pbrl import devices, envs
 from pbrl.config import ENV_SPEC, ConfigError
 from reward_service.acquisition import NAMES as ACQUISITIONS
 
+REWARD_MODELS = ("mlp", "transformer")
 RETRAIN_MODES = ("scratch", "finetune")
 LABEL_SCHEDULES = ("rounds", "hyperbolic", "inverse_quadratic", "christiano")
 SHORT_TAILS = ("drop", "pad")
@@ -29,10 +30,15 @@ class RewardServiceConfig:
                                        # ("": the first chunk's sizes are the pool's)
     max_predict_rows: int = 100_000    # rows of one reward/predict request
 
-    # the model: K MLP members r̂(s,a), or r̂(s) with state_only
+    # the model: K MLP members r̂(s,a), or r̂(s) with state_only; or (model: transformer, offline
+    # refits only: pbrl offline reward / policy) K Preference Transformers (pbrl.preference_transformer)
+    model: str = "mlp"                 # mlp | transformer
     ensemble_size: int = 3
     hidden_sizes: list = field(default_factory=lambda: [64, 64])
     state_only: bool = False
+    transformer_embed_dim: int = 32    # the paper's causal transformer: 256 wide, 1 layer, 4 heads;
+    transformer_layers: int = 1        # 32 wide keeps a refit to seconds on a CPU
+    transformer_heads: int = 4         # must divide transformer_embed_dim
 
     # training (Bradley-Terry cross-entropy; ties are 0.5)
     lr: float = 1e-3
@@ -117,6 +123,7 @@ class RewardServiceConfig:
         if self.acquisition not in ACQUISITIONS:
             raise ConfigError(f"reward_service.acquisition {self.acquisition!r} is not one of "
                               f"{', '.join(ACQUISITIONS)}")
+        self._check_model()
         if self.retrain not in RETRAIN_MODES:
             raise ConfigError(f"reward_service.retrain {self.retrain!r} is not one of {', '.join(RETRAIN_MODES)}")
         if self.short_tail not in SHORT_TAILS:
@@ -163,6 +170,21 @@ class RewardServiceConfig:
         ):
             raise ConfigError("reward_service.budget_schedule must be [[env_steps, labels], ...] with "
                               f"env_steps increasing and labels not decreasing, not {points!r}")
+
+    def _check_model(self) -> None:
+        if self.model not in REWARD_MODELS:
+            raise ConfigError(f"reward_service.model {self.model!r} is not one of {', '.join(REWARD_MODELS)}")
+        for name in ("transformer_embed_dim", "transformer_layers", "transformer_heads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"reward_service.{name} must be a whole number >= 1, not {value!r}")
+        if self.transformer_embed_dim % self.transformer_heads:
+            raise ConfigError(f"reward_service.transformer_heads={self.transformer_heads} must divide "
+                              f"transformer_embed_dim={self.transformer_embed_dim}")
+        if self.model == "transformer" and self.rime_warm_start_steps:
+            raise ConfigError("reward_service.rime_warm_start_steps regresses a per-step reward on single "
+                              "steps, which a Preference Transformer (model=transformer) does not have: "
+                              "set rime_warm_start_steps=0 or model=mlp")
 
     def _check_repeat_pair(self) -> None:
         n = self.repeat_pair

@@ -32,7 +32,7 @@ from pbrl.process import EXIT_STOP_RUN, StopSignal, role_config, role_parser
 from pbrl.logfile import LogError
 from reward_service.config import RewardServiceConfig
 from reward_service.resume import seed_state_from_log
-from reward_service.service import ROLE, RewardService
+from reward_service.service import ROLE, RewardService, check_online
 from reward_service.store import JournalDamaged, StateError, StateStore
 
 
@@ -44,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="first write a new state directory from this run's log (pbrl resume)")
     args = parser.parse_args(argv)
     cfg = role_config(args, "reward_service", RewardServiceConfig)
-    device = devices.resolve(cfg.device, "reward_service.device")  # refused here, before the bus
+    check_online(cfg)                                               # refused here, before the bus,
+    device = devices.resolve(cfg.device, "reward_service.device")  # as a device it cannot use
     torch.set_num_threads(cfg.torch_threads)
     state_dir = Path(args.state_dir) if args.state_dir else Path("state") / args.run / args.id
     try:

@@ -14,7 +14,11 @@ every segment that shares a step with a queried one (any issued query, answered 
 out, and up to 2,000 distinct random pairs of the rest are judged (``--test-pairs`` asks for a
 number, refused when the log cannot supply it). The correlation of r̂ with the env reward is taken
 over logged steps (queried ones included). The fit runs on ``--device`` (default auto: CUDA where
-torch sees it), never on the device the run's config named for its online service.
+torch sees it), never on the device the run's config named for its online service. With
+``--set model=transformer`` the fit is a Preference Transformer ensemble
+(pbrl.preference_transformer), whose per-step reward depends on the steps before it: its output
+normaliser and its correlation with the env reward are taken over logged steps each run on the
+window of its episode that ends at it, as a relabel runs them.
 """
 
 from __future__ import annotations
@@ -29,18 +33,27 @@ import torch
 from pbrl import devices
 from pbrl.config import from_dict, merge, parse_overrides
 from pbrl.logfile import LogError, LogReader
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.preference_transformer import (
+    PreferenceTransformerEnsemble,
+    episode_key,
+    episode_windows,
+    window_rewards,
+)
+from pbrl.reward_nets import model_from_snapshot
 from pbrl.schema import PreferenceQuery, encode, label_value, unpack
 from reward_service.config import RewardServiceConfig
 from reward_service.pool import PoolError, SegmentPool
 from reward_service.training import (
     LabelSet,
+    RewardModel,
     WarmStartData,
     agreement,
+    build_reward_model,
     fit,
     preference_logits,
     segment_inputs,
     set_output_normaliser,
+    set_output_normaliser_from,
 )
 
 
@@ -49,7 +62,7 @@ class LoggedLabels:
     queries: dict[str, PreferenceQuery] = field(default_factory=dict)   # issued, by id, in order
     choices: dict[str, int] = field(default_factory=dict)               # accepted label per query id
     label_msgs: dict = field(default_factory=dict)                      # the accepted Label messages
-    online: RewardEnsemble | None = None                                 # the last model version
+    online: RewardModel | None = None                                    # the last model version
     config: dict = field(default_factory=dict)
 
 
@@ -69,7 +82,7 @@ def read_labels(path: str) -> LoggedLabels:
             elif kind == "acks" and msg.accepted:
                 accepted.add(msg.query_id)
             elif kind == "reward":
-                out.online = RewardEnsemble.from_snapshot(msg)
+                out.online = model_from_snapshot(msg)
     for qid in out.queries:
         if qid in accepted and qid in sent:
             out.label_msgs[qid] = sent[qid]
@@ -98,6 +111,34 @@ def logged_steps(chunks: list, limit: int, rng: np.random.Generator) -> tuple[np
         idx = np.sort(rng.choice(len(r), limit, replace=False))
         o, a, r = o[idx], a[idx], r[idx]
     return o, a, r
+
+
+def logged_episode_steps(chunks: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every logged step with its episode: obs [N, ...], action [N, ...], env reward [N], episode
+    key [N] (pbrl.preference_transformer.episode_key) and step within the episode [N]."""
+    keys = [episode_key(m.msg.header.source_id, m.msg.header.incarnation, m.msg.env_index,
+                        unpack(m.msg.episode_id, "episode_id")) for m in chunks]
+    return (np.concatenate([unpack(m.msg.obs, "obs") for m in chunks]),
+            np.concatenate([unpack(m.msg.action, "action") for m in chunks]),
+            np.concatenate([unpack(m.msg.env_reward, "env_reward") for m in chunks]).astype(np.float64),
+            np.concatenate(keys),
+            np.concatenate([unpack(m.msg.episode_step, "episode_step") for m in chunks]).astype(np.int64))
+
+
+def normalise_by_windows(model: PreferenceTransformerEnsemble, chunks: list, limit: int,
+                         rng: np.random.Generator) -> float:
+    """Set a Preference Transformer's output normaliser over the rewards of up to ``limit`` logged
+    steps drawn uniformly, each run on its episode window as a relabel runs it; returns the
+    Pearson r of those rewards with the env reward."""
+    obs, act, env_reward, episode, step = logged_episode_steps(chunks)
+    ends = np.arange(len(env_reward))
+    if len(ends) > limit:
+        ends = np.sort(rng.choice(len(ends), limit, replace=False))
+    inputs = model.inputs(obs, None if model.state_only else act)
+    windows = episode_windows(episode, step, model.max_length)[ends]
+    raw = window_rewards(model, inputs, windows, normalised=False)
+    set_output_normaliser_from(model, raw)
+    return agreement(raw.mean(0).cpu().numpy(), env_reward[ends])
 
 
 JUDGED_PAIRS = 2000
@@ -170,7 +211,7 @@ def draw_pairs(n: int, count: int, rng: np.random.Generator) -> tuple[np.ndarray
     return i, i + 1 + (k - cum[i])
 
 
-def judged_accuracy(model: RewardEnsemble | None, segments: UnqueriedSegments,
+def judged_accuracy(model: RewardModel | None, segments: UnqueriedSegments,
                     pairs: tuple[np.ndarray, np.ndarray]) -> float:
     """How often the model orders the test pairs as their env-reward returns do (ties left out):
     a label-free test set, the same for every model scored."""
@@ -189,7 +230,7 @@ def judged_accuracy(model: RewardEnsemble | None, segments: UnqueriedSegments,
 
 @dataclass
 class OfflineReward:
-    model: RewardEnsemble
+    model: RewardModel
     labels: int                      # trainable labels fitted (held-out ones included)
     heldout: int
     heldout_accuracy: float          # the refit model on the held-out labels
@@ -223,13 +264,17 @@ class OfflineReward:
             out.append("no test pairs: fewer than 2 logged segments are unused by queries")
         out.append(f"r̂ agreement with the env reward (Pearson r): refit {self.env_agreement:.3f}, "
                    f"online model {self.online_env_agreement:.3f}")
+        if isinstance(self.model, PreferenceTransformerEnsemble):
+            m = self.model
+            out.insert(0, f"refit model: Preference Transformer ensemble ({m.members} members, embed {m.embed_dim}, "
+                          f"{m.layers} layer(s), {m.heads} heads, segments of up to {m.max_length} steps)")
         if self.relabeled:
             out.insert(0, f"relabeled {self.relabeled} queries: {self.changed} answers changed "
                           f"({self.changed / self.relabeled:.1%})")
         return out
 
 
-def _accuracy(model: RewardEnsemble | None, left, right, y) -> float:
+def _accuracy(model: RewardModel | None, left, right, y) -> float:
     decided = y != 0.5
     if model is None or not decided.any():
         return math.nan
@@ -279,8 +324,8 @@ def refit(path: str, cfg: RewardServiceConfig, relabeled: dict[str, int] | None 
     seg = next(iter(logged.queries.values())).left
     obs_dim = int(np.prod(unpack(seg.obs).shape[1:]))
     act_dim = int(np.prod(unpack(seg.action).shape[1:]))
-    template = RewardEnsemble(obs_dim, act_dim, cfg.ensemble_size, cfg.hidden_sizes, cfg.state_only,
-                              generator=torch.Generator().manual_seed(cfg.seed))
+    template = build_reward_model(cfg, obs_dim, act_dim, data.left.shape[1],
+                                  generator=torch.Generator().manual_seed(cfg.seed))
     template.set_input_normaliser(np.concatenate([data.left, data.right]).reshape(-1, template.input_dim))
     obs, act, env_reward = logged_steps(chunks, cfg.norm_samples, rng)
     warm = None
@@ -290,12 +335,19 @@ def refit(path: str, cfg: RewardServiceConfig, relabeled: dict[str, int] | None 
                              obs.reshape(len(obs), -1), refs.reshape(len(refs), -1))
     unlabelled, unlabelled_return = surf_segments(logged.queries.values(), cfg) if cfg.surf else (None, None)
     result = fit(template, data, cfg, rng, unlabelled, unlabelled_return, warm)
-    inputs = result.model.inputs(obs, None if cfg.state_only else act)
-    set_output_normaliser(result.model, inputs)
+    refit_env_agreement = None
+    if isinstance(result.model, PreferenceTransformerEnsemble):   # a step's reward needs its episode
+        # its own stream of draws, so that the test pairs below are the MLP refit's
+        refit_env_agreement = normalise_by_windows(result.model, chunks, cfg.norm_samples,
+                                                   np.random.default_rng((cfg.seed, 1)))
+    else:
+        set_output_normaliser(result.model, result.model.inputs(obs, None if cfg.state_only else act))
 
-    def env_corr(model: RewardEnsemble | None) -> float:
+    def env_corr(model: RewardModel | None) -> float:
         if model is None:
             return math.nan
+        if model is result.model and refit_env_agreement is not None:
+            return refit_env_agreement
         with torch.no_grad():
             predicted = model.predict(obs, None if model.state_only else act)[1].numpy()
         return agreement(predicted, env_reward)

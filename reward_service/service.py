@@ -16,6 +16,7 @@ import torch
 from pbrl import devices
 from pbrl import validate as V
 from pbrl.bus import CACHE_MODELS, CACHE_SMALL, Bus, BusClosed
+from pbrl.config import ConfigError
 from pbrl.process import StopSignal
 from pbrl.reward_nets import RewardEnsemble
 from pbrl.schema import (
@@ -67,10 +68,22 @@ def parse_parameters(text: str) -> dict[str, str]:
     return out
 
 
+def check_online(cfg: RewardServiceConfig) -> None:
+    """Refuse what the online service does not run: the Preference Transformer is offline-only (the
+    bus's reward/model and reward/predict carry per-step MLP ensembles, which the learner evaluates
+    on single transitions)."""
+    if cfg.model != "mlp":
+        raise ConfigError(f"reward_service.model={cfg.model} is offline-only: the online reward service "
+                          "trains and serves the MLP ensemble (model=mlp); refit a Preference Transformer "
+                          "from a run's log with pbrl offline reward LOG --set model=transformer, or train "
+                          "a policy on it with pbrl offline policy LOG --algo iql --reward-model transformer")
+
+
 class RewardService:
     """One reward service: call :meth:`tick` in a loop (or :meth:`run`)."""
 
     def __init__(self, cfg: RewardServiceConfig, bus: Bus, store: StateStore):
+        check_online(cfg)
         self.cfg = cfg
         self.bus = bus
         self.store = store

@@ -3,8 +3,10 @@
     P̂_k[σ⁰ ≻ σ¹] = sigmoid(R_k(σ⁰) - R_k(σ¹)),  R_k(σ) = Σ_t r̂_k(s_t, a_t)
 
 optionally under the random-answer error model P = (1 - ε) P̂ + ε/2. Labels y are P[σ⁰ ≻ σ¹]:
-1, 0 or 0.5 for a tie. Each member trains on its own bootstrap resample of the training labels
-(or all of them) in its own minibatch order; held-out labels are never trained on, and never choose
+1, 0 or 0.5 for a tie. With ``model: transformer`` (offline refits) R_k is member k's Preference
+Transformer score S(σ) (pbrl.preference_transformer); all below applies to it but RIME's warm
+start. Each member trains on its own bootstrap resample of the training labels (or all of them) in
+its own minibatch order; held-out labels are never trained on, and never choose
 anything: with early stopping a fixed share of the *training* labels (``early_stopping_fraction``,
 chosen by query id) picks the epoch instead of being trained on, and the held-out accuracy reported
 is of the untouched held-out set.
@@ -55,10 +57,27 @@ import numpy as np
 import torch
 
 from pbrl import devices
+from pbrl.preference_transformer import PreferenceTransformerEnsemble
 from pbrl.reward_nets import RewardEnsemble, flat_inputs
 from pbrl.schema import PreferenceQuery, unpack
 from pbrl.state_entropy import StateEntropyReward
 from reward_service.config import RewardServiceConfig
+
+
+RewardModel = RewardEnsemble | PreferenceTransformerEnsemble   # what fit() trains (cfg.model)
+
+
+def build_reward_model(cfg: RewardServiceConfig, obs_dim: int, act_dim: int, segment_length: int,
+                       generator: torch.Generator | None = None) -> RewardModel:
+    """A freshly initialised model as ``cfg.model`` names it: the MLP ensemble (ensemble_size
+    members of hidden_sizes) or the Preference Transformer ensemble (ensemble_size members of the
+    transformer_* sizes, for segments of up to ``segment_length`` steps)."""
+    if cfg.model == "transformer":
+        return PreferenceTransformerEnsemble(obs_dim, act_dim, cfg.ensemble_size, cfg.transformer_embed_dim,
+                                             cfg.transformer_layers, cfg.transformer_heads, segment_length,
+                                             cfg.state_only, generator=generator)
+    return RewardEnsemble(obs_dim, act_dim, cfg.ensemble_size, cfg.hidden_sizes, cfg.state_only,
+                          generator=generator)
 
 
 @dataclass
@@ -170,7 +189,7 @@ class WarmStart:
 
 @dataclass
 class FitResult:
-    model: RewardEnsemble
+    model: RewardModel
     epochs: int
     train_loss: float
     train_accuracy: float
@@ -229,21 +248,16 @@ def crop_pairs(left, right, lengths: np.ndarray, left_starts: np.ndarray, right_
     return out[0], out[1], mask
 
 
-def preference_logits(model: RewardEnsemble, left: torch.Tensor, right: torch.Tensor,
+def preference_logits(model: RewardModel, left: torch.Tensor, right: torch.Tensor,
                       mask: torch.Tensor | None = None) -> torch.Tensor:
     """R_k(left) - R_k(right): [K, n] from left/right [n, H, D] (shared) or [K, n, H, D] (per member).
 
     ``mask`` ([n, H] or [K, n, H] bool, shared by left and right; e.g. from :func:`crop_pairs`)
-    restricts each return to the steps where it is True."""
+    restricts each return to the steps where it is True. R_k is the model's segment score: the
+    MLP ensemble's return, the Preference Transformer's S(σ)."""
     n = left.shape[-3]
     both = torch.cat([left, right], dim=-3)
-    if mask is None:
-        returns = model.segment_returns(both)
-    else:
-        *lead, steps, dim = both.shape
-        per_step = model.raw(both.reshape(*lead[:-1], lead[-1] * steps, dim))
-        per_step = per_step.reshape(model.members, lead[-1], steps)
-        returns = (per_step * torch.cat([mask, mask], dim=-2).to(per_step.dtype)).sum(-1)
+    returns = model.segment_returns(both, None if mask is None else torch.cat([mask, mask], dim=-2))
     return returns[:, :n] - returns[:, n:]
 
 
@@ -264,7 +278,7 @@ def preference_loss(logits: torch.Tensor, y: torch.Tensor, error_rate: float = 0
     return -(y * torch.log(p) + (1 - y) * torch.log1p(-p))
 
 
-def _evaluate(model: RewardEnsemble, left, right, y, error_rate: float) -> tuple[float, float]:
+def _evaluate(model: RewardModel, left, right, y, error_rate: float) -> tuple[float, float]:
     """(accuracy of the ensemble-mean preference on non-tie labels, mean loss)."""
     if len(y) == 0:
         return float("nan"), float("nan")
@@ -278,7 +292,7 @@ def _evaluate(model: RewardEnsemble, left, right, y, error_rate: float) -> tuple
     return ((p[decided] > 0.5) == (y[decided] > 0.5)).float().mean().item(), loss
 
 
-def _ensemble_logits(model: RewardEnsemble, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+def _ensemble_logits(model: RewardModel, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
     """R_k(left) - R_k(right) [K, n] of full segments, in blocks of 256 pairs, without gradients."""
     with torch.no_grad():
         if len(left) == 0:
@@ -287,7 +301,7 @@ def _ensemble_logits(model: RewardEnsemble, left: torch.Tensor, right: torch.Ten
                           for i in range(0, len(left), 256)], dim=1)
 
 
-def pseudo_labels(model: RewardEnsemble, left: torch.Tensor, right: torch.Tensor,
+def pseudo_labels(model: RewardModel, left: torch.Tensor, right: torch.Tensor,
                   tau: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """SURF's pseudo-labels of unlabelled pairs left/right [m, H, D]: (y [m], 1.0 where the
     ensemble-mean p̄ = mean_k sigmoid(R_k(left) - R_k(right)) is over ½, else 0.0; the confidence
@@ -319,7 +333,7 @@ class _Surf:
         self.rng = rng.spawn(1)[0]
         self.drawn = self.used = self.audited = self.agreed = 0
 
-    def loss(self, net: RewardEnsemble, labelled: int) -> torch.Tensor | None:
+    def loss(self, net: RewardModel, labelled: int) -> torch.Tensor | None:
         """surf_weight × the BT loss of surf_ratio·``labelled`` fresh pairs' confident pseudo-labels
         (summed over members, averaged over every drawn pair); None when none is confident."""
         cfg, n = self.cfg, len(self.x)
@@ -372,7 +386,7 @@ class _Rime:
             return c.rime_beta_max
         return c.rime_beta_max - (c.rime_beta_max - c.rime_beta_min) * (epoch - 1) / (c.epochs - 1)
 
-    def select(self, net: RewardEnsemble, left, right, y: torch.Tensor, epoch: int) -> np.ndarray:
+    def select(self, net: RewardModel, left, right, y: torch.Tensor, epoch: int) -> np.ndarray:
         """TRUSTED / FLIPPED / DROPPED [n] for labels y [n] of pairs left/right under ``net``."""
         c = self.cfg
         kl = label_kl(y, torch.sigmoid(_ensemble_logits(net, left, right)).mean(0))
@@ -394,7 +408,7 @@ class _Rime:
         return status
 
 
-def fit(model: RewardEnsemble, data: PairData, cfg: RewardServiceConfig, rng: np.random.Generator,
+def fit(model: RewardModel, data: PairData, cfg: RewardServiceConfig, rng: np.random.Generator,
         unlabelled: np.ndarray | None = None, unlabelled_return: np.ndarray | None = None,
         warm: WarmStartData | None = None) -> FitResult:
     """Train on ``data`` and return the fitted model (a new object; ``model`` is not changed).
@@ -539,7 +553,13 @@ def _cropped(left: torch.Tensor, right: torch.Tensor, cfg: RewardServiceConfig, 
 def set_output_normaliser(model: RewardEnsemble, inputs: torch.Tensor) -> None:
     """Zero mean, unit std of the ensemble-mean raw reward over ``inputs`` [S, input_dim]."""
     with torch.no_grad():
-        mean_reward = model.raw(inputs).mean(0)
+        set_output_normaliser_from(model, model.raw(inputs))
+
+
+def set_output_normaliser_from(model: RewardModel, member_rewards: torch.Tensor) -> None:
+    """Zero mean, unit std of the ensemble mean of raw rewards [K, S] (any model's, e.g. a
+    Preference Transformer's over episode windows: pbrl.preference_transformer.window_rewards)."""
+    mean_reward = member_rewards.mean(0)
     std = mean_reward.std(unbiased=False).item() if len(mean_reward) > 1 else 0.0
     model.norm_mean = mean_reward.mean().item() if len(mean_reward) else 0.0
     model.norm_std = std if std > 1e-6 else 1.0

@@ -396,3 +396,59 @@ def test_csv_indices_name_the_flattened_steps_of_an_imported_minari_data_set(tmp
     for seg, start in ((query.left, a), (query.right, b)):
         np.testing.assert_allclose(S.unpack(seg.obs), obs[start:start + 5], rtol=1e-6)
         np.testing.assert_allclose(S.unpack(seg.action), actions[start:start + 5], rtol=1e-6)
+
+
+# ----------------------------------------------------------------- pbrl offline label
+
+
+def index_of(truth: Truth, seg: S.Segment) -> int:
+    """The flattened index of a segment's first step, found from its episode and step."""
+    at = np.flatnonzero((truth.source == seg.source_id) & (truth.episode_id == seg.episode_id)
+                        & (truth.episode_step == seg.start_step))
+    assert len(at) == 1
+    return int(at[0])
+
+
+def test_a_scripted_teacher_labels_random_pairs_of_the_logs_segments(truth):
+    from labeler.config import LabelerConfig
+    from labeler.offline import label_log
+
+    before = digest(truth.log / "log.mcap")
+    out = label_log(str(truth.log), LabelerConfig(teacher="oracle"), pairs=30, segment=H, seed=3)
+    assert out["labels"] == 30 and out["annotator"] == "offline.oracle"
+    assert digest(truth.log / "log.mcap") == before
+    queries, labels, acks = imported(truth.log)
+    assert len(queries) == len(labels) == len(acks) == 30
+    valid = set(truth.valid_starts().tolist())
+    starts = []
+    for qid, m in queries.items():
+        q, lab = m.msg, labels[qid].msg
+        a, b = index_of(truth, q.left), index_of(truth, q.right)
+        assert a in valid and b in valid and a != b          # inside one episode, never itself
+        check_segment(truth, q.left, a)
+        check_segment(truth, q.right, b)
+        ra, rb = truth.reward[a:a + H].astype(np.float64).sum(), truth.reward[b:b + H].astype(np.float64).sum()
+        assert lab.choice == (S.Choice.LEFT if ra > rb else S.Choice.RIGHT)
+        assert lab.teacher == "oracle" and labels[qid].topic == f"pbrl/{RUN}/labels/offline.oracle"
+        assert acks[qid].msg.accepted
+        starts += [a, b]
+    assert len(set(starts)) > 40                               # drawn across the log, not a few
+    assert len(offline.read_labels(str(truth.log)).choices) == 30
+
+
+def test_offline_label_refuses_a_second_run_under_one_annotator_and_too_long_segments(truth, capsys):
+    from labeler.offline import main as label_main
+
+    assert label_main([str(truth.log), "--pairs", "5", "--segment", str(H)]) == 0
+    assert "labeled 5 pairs of 10-step segments" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        label_main([str(truth.log), "--pairs", "5", "--segment", str(H)])
+    assert exc.value.code == 2
+    assert "already has queries offline.oracle-0000000" in capsys.readouterr().err
+    assert label_main([str(truth.log), "--pairs", "5", "--segment", str(H), "--teacher", "mistake",
+                       "--eps", "0.5", "--annotator", "noisy"]) == 0
+    assert len(imported(truth.log)[1]) == 10
+    with pytest.raises(SystemExit):
+        label_main([str(truth.log), "--pairs", "5", "--segment", str(EPISODE + 1), "--annotator", "x"])
+    assert "0 segments of 41 steps lie inside one episode (its longest episode has 40 steps)" in \
+        capsys.readouterr().err

@@ -248,3 +248,37 @@ def test_resume_continues_the_label_count_and_links_the_logs(procs, tmp_path):
     assert service[-1]["labels"] <= 100                          # within the old run's budget
     assert learner[0]["env_steps"] >= old_steps - 64
     assert learner[-1]["env_steps"] >= old_steps + 1500 - 64
+
+
+@pytest.mark.timeout(600)
+def test_offline_label_then_compare_prints_a_row_per_method(logged_run, tmp_path):
+    import json
+    import shutil
+
+    from reward_service.offline import read_labels
+
+    run = tmp_path / "run"
+    shutil.copytree(logged_run.parent, run)          # the session's run stays as it is
+    segment = read_labels(str(run)).config["reward_service"]["segment_length"]
+    done = pbrl("offline", "label", str(run), "--pairs", "40", "--segment", str(segment), timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"labeled 40 pairs of {segment}-step segments" in done.stdout, done.stdout
+    assert len(read_labels(str(run)).choices) == 100 + 40    # the run's own labels and the teacher's
+    methods = ["iql-mlp", "iql-pt", "ipl", "cpl", "iql-env"]
+    done = pbrl("offline", "compare", str(run), "--methods", ",".join(methods), "--seeds", "2",
+                "--updates", "100", "--set", "eval_episodes=1", "--set", "cpl_pairs=16",
+                "--reward-set", "epochs=5", "--json", str(tmp_path / "cmp.json"), timeout=560)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = {line.split()[0]: line for line in done.stdout.splitlines() if line.split()[:1]
+            and line.split()[0] in methods}
+    assert list(rows) == methods, done.stdout
+    for method, line in rows.items():
+        assert re.search(r"\s2\s+-?[\d.]+ \[-?[\d.]+, -?[\d.]+\]", line), line   # mean [CI] over 2 seeds
+        heldout, judged = re.findall(r"\s(0\.\d{3}|1\.000|-)(?=\s)", line)[:2]
+        assert (heldout != "-") == (method != "iql-env"), line     # every method but the env reward's
+        assert (judged != "-") == method.endswith(("mlp", "pt")), line   # the reward models
+    figures = {r["method"]: r for r in json.loads((tmp_path / "cmp.json").read_text())["results"]}
+    assert all(len(figures[m]["returns"]) == 2 for m in methods)
+    assert 0.5 < figures["iql-mlp"]["judged_accuracy"] <= 1
+    done = pbrl("offline", "compare", str(run), "--methods", "iql-mlp,ppo", timeout=60)
+    assert done.returncode == 2 and "unknown method 'ppo': choose from iql-mlp" in done.stderr, done.stderr
