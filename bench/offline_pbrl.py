@@ -14,8 +14,8 @@ Preference Transformer, IPL and CPL, over seeds.
    accuracy of the reward models on held-out labels and on unqueried segment pairs, wall time.
 
 Everything lands in ``--out`` (default bench/results/offline_pbrl/); a finished stage or method is
-not run again, so an interrupted benchmark resumes. Sizes: default Hopper-v5, 30,000 env steps, 200
-online labels, 1,000 offline pairs, 10,000 updates per policy, 3 seeds; ``--quick``: Pendulum-v1,
+not run again, so an interrupted benchmark resumes. Sizes: default Hopper-v5, 20,000 env steps, 200
+online labels, 1,000 offline pairs, 5,000 updates per policy, 3 seeds (about 40 minutes on 2 cores); ``--quick``: Pendulum-v1,
 6,000 steps, 60 labels, 200 pairs, 1,500 updates, 2 seeds (minutes).
 """
 
@@ -33,7 +33,7 @@ sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import machine, report  # noqa: E402
 
-FULL = dict(env="Hopper-v5", steps=30_000, budget=200, pairs=1000, updates=10_000, seeds=3)
+FULL = dict(env="Hopper-v5", steps=20_000, budget=200, pairs=1000, updates=5_000, seeds=3)
 QUICK = dict(env="Pendulum-v1", steps=6_000, budget=60, pairs=200, updates=1_500, seeds=2)
 QUICK_RUN = ["--set", "local.rounds=6", "--set", "learner.sac.hidden=[128,128]",
              "--set", "learner.sac.batch_size=128", "--set", "learner.sac.learning_starts=1000",
@@ -113,7 +113,8 @@ def main() -> None:
             return res.summary()
         s = stage(out, f"method-{method}", one)
         results.append(MethodResult(method, s["returns"], s["random_returns"], s["seconds"],
-                                    s["heldout_accuracies"], s["judged_accuracies"]))
+                                    s["heldout_accuracies"], s["judged_accuracies"],
+                                    [s["test_pairs"]] if s["test_pairs"] is not None else []))
         print(f"{method} done", flush=True)
     print(table(results))
     report({"machine": machine(), "size": size, "data": data, "labels": labeled,

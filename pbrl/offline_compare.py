@@ -51,6 +51,7 @@ class MethodResult:
     seconds: list[float] = field(default_factory=list)          # per seed: refit + policy, wall
     heldout_accuracy: list[float] = field(default_factory=list)  # per seed (reward-model methods)
     judged_accuracy: list[float] = field(default_factory=list)
+    test_pairs: list[int] = field(default_factory=list)          # per seed: decided test pairs judged
 
     def summary(self) -> dict:
         r = np.asarray(self.returns, np.float64)
@@ -60,6 +61,7 @@ class MethodResult:
                 "seconds_mean": float(np.mean(self.seconds)),
                 "heldout_accuracy": _mean(self.heldout_accuracy),
                 "judged_accuracy": _mean(self.judged_accuracy),
+                "test_pairs": int(np.mean(self.test_pairs)) if self.test_pairs else None,
                 "returns": self.returns, "random_returns": self.random_returns, "seconds": self.seconds,
                 "heldout_accuracies": self.heldout_accuracy, "judged_accuracies": self.judged_accuracy}
 
@@ -78,15 +80,17 @@ def run_method(path: str, method: str, seed: int, policy_values: dict, reward_va
     cfg = from_dict(OfflinePolicyConfig, {**policy_values, "algo": algo, "seed": seed, "device": device},
                     "offline policy")
     started = time.monotonic()
-    model, heldout, judged = None, math.nan, math.nan
+    model, heldout, judged, test_pairs = None, math.nan, math.nan, 0
     if reward not in (None, "env"):
         fitted = refit(path, service_config(path, {**reward_values, "model": reward, "seed": seed}, device))
         model, heldout, judged = fitted.model, fitted.heldout_accuracy, fitted.judged_accuracy
+        test_pairs = fitted.test_decided
     out = train(path, cfg, model)
     if out.get("heldout_accuracy") is not None:     # ipl, cpl: their own preference on held-out labels
         heldout = out["heldout_accuracy"]
     return {"eval_return": float(out["eval_return"]), "random_return": float(out["random_return"]),
-            "seconds": time.monotonic() - started, "heldout_accuracy": heldout, "judged_accuracy": judged}
+            "seconds": time.monotonic() - started, "heldout_accuracy": heldout, "judged_accuracy": judged,
+            "test_pairs": test_pairs}
 
 
 def compare(path: str, methods=DEFAULT_METHODS, seeds: int = 3, policy_values: dict | None = None,
@@ -108,6 +112,7 @@ def compare(path: str, methods=DEFAULT_METHODS, seeds: int = 3, policy_values: d
                 res.heldout_accuracy.append(one["heldout_accuracy"])
             if METHODS[method][1] not in (None, "env"):
                 res.judged_accuracy.append(one["judged_accuracy"])
+                res.test_pairs.append(one["test_pairs"])
             progress(f"  {method} seed {seed}: return {one['eval_return']:.1f} "
                      f"(random {one['random_return']:.1f}) in {one['seconds']:.0f} s")
         results.append(res)
@@ -118,13 +123,15 @@ def table(results: list[MethodResult]) -> str:
     def acc(v: float | None) -> str:
         return "-" if v is None else f"{v:.3f}"
 
-    rows = [("method", "seeds", "return (mean [95% CI])", "random", "held-out acc", "test-pair acc", "wall s")]
+    rows = [("method", "seeds", "return (mean [95% CI])", "random", "held-out acc", "test-pair acc", "test pairs",
+             "wall s")]
     for r in results:
         s = r.summary()
         lo, hi = s["return_ci"]
         ci = f" [{lo:.1f}, {hi:.1f}]" if not math.isnan(lo) else ""
         rows.append((r.method, str(s["seeds"]), f"{s['return_mean']:.1f}{ci}", f"{s['random_return_mean']:.1f}",
-                     acc(s["heldout_accuracy"]), acc(s["judged_accuracy"]), f"{s['seconds_mean']:.0f}"))
+                     acc(s["heldout_accuracy"]), acc(s["judged_accuracy"]),
+                     "-" if s["test_pairs"] is None else f"{s['test_pairs']:,}", f"{s['seconds_mean']:.0f}"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
                      for row in rows)
