@@ -17,11 +17,9 @@ import numpy as np
 from labeler.config import SCRIPTED, LabelerConfig
 from labeler.teachers import Teacher
 from pbrl.config import ConfigError, from_dict
-from pbrl.import_labels import (LabelImportError, LogSteps, choice_counts, env_of, query_at, read_steps,
-                                write_labeled_queries)
+from pbrl.import_labels import (LabelImportError, LogSteps, check_annotator, choice_counts, env_of, query_at,
+                                read_steps, write_labeled_queries)
 from pbrl.logfile import LogError, LogReader
-from pbrl.topics import check_name
-from pbrl.validate import MAX_ID_CHARS
 
 ACQUISITION = "uniform"
 
@@ -57,13 +55,7 @@ def label_log(log_path: str, teacher: LabelerConfig, pairs: int, segment: int,
               annotator: str | None = None, seed: int = 0) -> dict:
     """Draw ``pairs`` pairs of ``segment``-step segments of the log, have ``teacher`` answer them
     and write the queries and labels into a new segment of the log; returns a summary."""
-    annotator = annotator or f"offline.{teacher.teacher}"
-    try:
-        check_name("annotator", annotator)
-    except ValueError as exc:
-        raise LabelImportError(f"--annotator: {exc}") from None
-    if len(annotator) > MAX_ID_CHARS - 8:
-        raise LabelImportError(f"--annotator has at most {MAX_ID_CHARS - 8} characters, not {len(annotator)}")
+    annotator = check_annotator(annotator or f"offline.{teacher.teacher}")
     if pairs < 1 or segment < 1:
         raise LabelImportError(f"--pairs and --segment must be at least 1 (got {pairs} and {segment})")
     steps = read_steps(log_path)

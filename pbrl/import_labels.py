@@ -458,6 +458,18 @@ def segment_at(steps: LogSteps, start: int, H: int) -> Segment:
 # ----------------------------------------------------------------- the import
 
 
+def check_annotator(annotator: str) -> str:
+    """An annotator id that can name a labels/<id> topic, and <id>-NNNNNNN query ids within the
+    ids' length limit; LabelImportError otherwise."""
+    try:
+        check_name("annotator", annotator)
+    except ValueError as exc:
+        raise LabelImportError(f"--annotator: {exc}") from None
+    if len(annotator) > MAX_ID_CHARS - 8:
+        raise LabelImportError(f"--annotator has at most {MAX_ID_CHARS - 8} characters, not {len(annotator)}")
+    return annotator
+
+
 def default_annotator(file: str | Path) -> str:
     stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(file).stem).strip("._") or "labels"
     return f"import.{stem}"[:64]
@@ -479,13 +491,7 @@ def import_labels(file: str | Path, log: str | Path, annotator: str | None = Non
                   drop_crossing: bool = False) -> dict:
     """Import the label file ``file`` into the log at ``log`` as a new segment; returns a summary.
     Raises LogError or LabelImportError (nothing written) for what cannot be imported."""
-    annotator = annotator or default_annotator(file)
-    try:
-        check_name("annotator", annotator)
-    except ValueError as exc:
-        raise LabelImportError(f"--annotator: {exc}") from None
-    if len(annotator) > MAX_ID_CHARS - 8:
-        raise LabelImportError(f"--annotator has at most {MAX_ID_CHARS - 8} characters, not {len(annotator)}")
+    annotator = check_annotator(annotator or default_annotator(file))
     pairs = read_pairs(file, segment, fmt)
     steps = read_steps(log)
     H = pairs.length

@@ -31,15 +31,14 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import math
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pbrl.reward_nets import checked_inputs, load_snapshot, snapshot_spec
-from pbrl.schema import RewardModelSnapshot, pack_named
+from pbrl.reward_nets import checked_inputs, load_snapshot, snapshot_of, snapshot_spec
+from pbrl.schema import RewardModelSnapshot
 
 SPEC_KIND = "preference_transformer_ensemble"
 WINDOW_BATCH = 2048   # windows per forward pass of a relabel
@@ -192,13 +191,7 @@ class PreferenceTransformerEnsemble(nn.Module):
     # ------------------------------------------------------------------ snapshots
 
     def to_snapshot(self) -> RewardModelSnapshot:
-        msg = RewardModelSnapshot(
-            version=self.version, spec_json=json.dumps(self.spec(), sort_keys=True),
-            norm_mean=self.norm_mean, norm_std=self.norm_std, num_labels=self.num_labels,
-            heldout_accuracy=self.heldout_accuracy,
-        )
-        pack_named({k: v.detach().cpu().numpy() for k, v in self.state_dict().items()}, msg.tensors)
-        return msg
+        return snapshot_of(self)
 
     @classmethod
     def from_snapshot(cls, msg: RewardModelSnapshot,

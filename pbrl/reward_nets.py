@@ -290,13 +290,7 @@ class RewardEnsemble(nn.Module):
     # ------------------------------------------------------------------ snapshots
 
     def to_snapshot(self) -> RewardModelSnapshot:
-        msg = RewardModelSnapshot(
-            version=self.version, spec_json=json.dumps(self.spec(), sort_keys=True),
-            norm_mean=self.norm_mean, norm_std=self.norm_std, num_labels=self.num_labels,
-            heldout_accuracy=self.heldout_accuracy,
-        )
-        pack_named({k: v.detach().cpu().numpy() for k, v in self.state_dict().items()}, msg.tensors)
-        return msg
+        return snapshot_of(self)
 
     @classmethod
     def from_snapshot(cls, msg: RewardModelSnapshot, device: torch.device | str | None = None) -> "RewardEnsemble":
@@ -306,6 +300,18 @@ class RewardEnsemble(nn.Module):
         model = cls(spec["obs_dim"], spec["act_dim"], spec["members"], spec["hidden"], spec["state_only"])
         load_snapshot(model, msg)
         return model if device is None else model.to(device)
+
+
+def snapshot_of(model: nn.Module) -> RewardModelSnapshot:
+    """A model's snapshot: its spec, CPU tensors and bookkeeping (version, normaliser, labels,
+    held-out accuracy); :func:`load_snapshot` reads it back."""
+    msg = RewardModelSnapshot(
+        version=model.version, spec_json=json.dumps(model.spec(), sort_keys=True),
+        norm_mean=model.norm_mean, norm_std=model.norm_std, num_labels=model.num_labels,
+        heldout_accuracy=model.heldout_accuracy,
+    )
+    pack_named({k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}, msg.tensors)
+    return msg
 
 
 def snapshot_spec(msg: RewardModelSnapshot, kind: str) -> dict:
