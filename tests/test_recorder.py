@@ -208,12 +208,15 @@ def test_restarted_recorder_continues_in_a_new_segment_and_fetches_what_it_misse
     run_dir.mkdir()
     out = run_dir / "log.mcap"
     recorder = start_recorder(procs, router, run_id, out)
-    count = 600   # 30 s at 20 a second: the publishers outlive the restart
+    # 30 s at 10 a second: the publishers outlive the restart, and their caches (CACHE_CHUNKS, 128)
+    # hold 12.8 s, room for the 3 s outage and a restarted recorder's start on a loaded machine (at
+    # 20 a second, 6.4 s, a CI run once lost 71 messages to a slow start)
+    count = 300
     with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
         stats = bus.subscribe(bus.topics.metrics("recorder"), S.Metrics)
         wait_member(bus, "recorder")
         pubs = [procs.start("-m", "pbrl.loadgen", "--run", run_id, "--id", f"pub-{i}", "--count",
-                            str(count), "--steps", "20", "--rate", "20", "--connect", router,
+                            str(count), "--steps", "20", "--rate", "10", "--connect", router,
                             name=f"pub-{i}") for i in range(2)]
         wait_stats(stats, lambda v: v.get("durable", 0) >= 100, 60, recorder, procs)
         procs.stop(recorder, signal.SIGKILL)
