@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pbrl.reward_nets import checked_inputs, load_snapshot, snapshot_of, snapshot_spec
+from pbrl.reward_nets import checked_inputs, load_snapshot, snapshot_of, snapshot_spec, standardise_inputs
 from pbrl.schema import RewardModelSnapshot
 
 SPEC_KIND = "preference_transformer_ensemble"
@@ -147,10 +147,7 @@ class PreferenceTransformerEnsemble(nn.Module):
                                              generator=generator)
 
     def set_input_normaliser(self, inputs: Tensor | np.ndarray) -> None:
-        """Standardise inputs with the mean/std of ``inputs`` [N, input_dim]."""
-        x = torch.as_tensor(inputs, dtype=torch.float32).reshape(-1, self.input_dim)
-        self.in_mean.copy_(x.mean(0))
-        self.in_std.copy_(x.std(0, unbiased=False).clamp_min(1e-6))
+        standardise_inputs(self, inputs)
 
     def inputs(self, obs, act=None, lead: int = 1) -> Tensor:
         """Net inputs [*lead_shape, input_dim], as :meth:`RewardEnsemble.inputs

@@ -61,6 +61,14 @@ def flat_inputs(obs, act, state_only: bool, lead: int = 1) -> Tensor:
     return torch.cat([o, a.reshape(*lead_shape, math.prod(a.shape[lead:])).to(torch.float32)], dim=-1)
 
 
+def standardise_inputs(model: nn.Module, inputs: Tensor | np.ndarray) -> None:
+    """Set a reward model's input normaliser (its in_mean/in_std buffers) to the mean/std of
+    ``inputs`` [N, input_dim]."""
+    x = torch.as_tensor(inputs, dtype=torch.float32).reshape(-1, model.input_dim)
+    model.in_mean.copy_(x.mean(0))
+    model.in_std.copy_(x.std(0, unbiased=False).clamp_min(1e-6))
+
+
 def checked_inputs(obs, act, lead: int, obs_dim: int, act_dim: int, state_only: bool) -> Tensor:
     """:func:`flat_inputs` of a model of these sizes, after checking obs and act against them;
     raises ValueError naming the problem."""
@@ -147,10 +155,7 @@ class RewardEnsemble(nn.Module):
                               generator=generator)
 
     def set_input_normaliser(self, inputs: Tensor | np.ndarray) -> None:
-        """Standardise inputs with the mean/std of ``inputs`` [N, input_dim]."""
-        x = torch.as_tensor(inputs, dtype=torch.float32).reshape(-1, self.input_dim)
-        self.in_mean.copy_(x.mean(0))
-        self.in_std.copy_(x.std(0, unbiased=False).clamp_min(1e-6))
+        standardise_inputs(self, inputs)
 
     # ------------------------------------------------------------------ evaluation
 
