@@ -23,10 +23,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from actors.config import ActorConfig
 from pbrl import envs
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.bus import CACHE_CHUNKS, Bus
-from pbrl.policy_nets import PolicySpec, act, from_message
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.bus.session import CACHE_CHUNKS, Bus
+from pbrl.nets.policy import PolicySpec, act, from_message
 
 log = logging.getLogger(__name__)
 

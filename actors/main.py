@@ -11,7 +11,7 @@ import logging
 
 from actors.actor import Actor
 from actors.config import ActorConfig
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus.session import Bus, BusClosed
 from pbrl.config import bus_config_from_args
 from pbrl.process import StopSignal, role_config, role_parser
 

@@ -16,7 +16,7 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 
-from pbrl.ports import free_port, wait_for_port  # noqa: F401  (re-exported for the benchmarks)
+from pbrl.bus.ports import free_port, wait_for_port  # noqa: F401  (re-exported for the benchmarks)
 
 
 def machine() -> str:
@@ -61,7 +61,7 @@ class Cluster:
     def __init__(self, log_dir: str, endpoint: str | None = None, listen: str | None = None,
                  router_prefix: Sequence[str] = (), certs: str | None = None):
         """``certs``: a pbrl certs folder holding every identity the bench will start: the router
-        listens on TLS with the access control of pbrl.acl, each role joins with ``--certs``."""
+        listens on TLS with the access control of pbrl.security.acl, each role joins with ``--certs``."""
         self.certs = certs
         self.endpoint = endpoint or f"{'tls' if certs else 'tcp'}/127.0.0.1:{free_port()}"
         self.log_dir = log_dir

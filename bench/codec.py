@@ -3,7 +3,7 @@
     python bench/codec.py [--json PATH]
 
 Prints MB/s of encoded bytes for encode+decode (protobuf bytes, the wire path), for decode plus
-the receiving role's check of the chunk against the env (``pbrl.validate.check_chunk``), and for
+the receiving role's check of the chunk against the env (``pbrl.bus.validate.check_chunk``), and for
 the full numpy -> bytes -> numpy round trip (pack, encode, decode, unpack every array).
 Goal: >= 300 MB/s.
 """
@@ -22,9 +22,9 @@ sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 import numpy as np  # noqa: E402
 
 from bench._common import machine, report  # noqa: E402
-from pbrl import schema as S  # noqa: E402
-from pbrl import validate as V  # noqa: E402
-from pbrl.loadgen import make_chunk  # noqa: E402
+from pbrl.bus import schema as S  # noqa: E402
+from pbrl.bus import validate as V  # noqa: E402
+from pbrl.bus.loadgen import make_chunk  # noqa: E402
 
 FIELDS = ("obs", "action", "env_reward", "terminated", "truncated", "episode_id", "episode_step",
           "policy_version", "next_obs_step", "next_obs", "qpos", "qvel", "sim_time")

@@ -32,7 +32,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import machine  # noqa: E402
-from pbrl.logfile import LogReader  # noqa: E402
+from pbrl.log.reader import LogReader  # noqa: E402
 
 METHODS = ["sac", "zero-label", "prefppo", "pebble-nopretrain", "pebble", "rune", "qpa", "surf", "rime"]
 DEFAULT_METHODS = METHODS[:7]  # the policy-side methods; surf and rime on request

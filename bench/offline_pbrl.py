@@ -92,7 +92,7 @@ def main() -> None:
           f"({data['wall_s']:.0f} s)", flush=True)
 
     def label() -> dict:
-        from pbrl.logfile import LogReader
+        from pbrl.log.reader import LogReader
         with LogReader(run_dir) as log:
             cfg = log.summary().config or {}
         segment = (cfg.get("reward_service") or {}).get("segment_length", 50)
@@ -103,7 +103,7 @@ def main() -> None:
     labeled = stage(out, "labels", label)
     print(labeled["output"], flush=True)
 
-    from pbrl.offline_compare import MethodResult, compare, table
+    from offline.compare import MethodResult, compare, table
 
     results = []
     for method in [m for m in args.methods.split(",") if m]:

@@ -2,7 +2,7 @@
 
     python bench/record.py [--publishers 2] [--count 3000] [--steps 200] [--json PATH]
 
-Starts a router, the recorder and N publisher processes (pbrl.loadgen, blocking congestion
+Starts a router, the recorder and N publisher processes (pbrl.bus.loadgen, blocking congestion
 control) on loopback. MB/s is the payload bytes of the recorded trajectory chunks divided by the
 span of their log times (first to last message written). Zero loss: every chunk sent is in the
 file, each source's sequence complete. Goal: >= 100 MB/s from 2 publishers.
@@ -25,7 +25,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import free_port, machine, report  # noqa: E402
-from pbrl.logfile import LogReader  # noqa: E402
+from pbrl.log.reader import LogReader  # noqa: E402
 
 
 def main() -> None:
@@ -53,7 +53,7 @@ def main() -> None:
         start("-m", "pbrl.cli", "router", "--listen", endpoint)
         time.sleep(0.5)
         recorder = start("-m", "pbrl.cli", "record", "--run", run, "--out", str(out), "--connect", endpoint)
-        pubs = [start("-m", "pbrl.loadgen", "--run", run, "--id", f"pub-{i}", "--count", str(args.count),
+        pubs = [start("-m", "pbrl.bus.loadgen", "--run", run, "--id", f"pub-{i}", "--count", str(args.count),
                       "--steps", str(args.steps), "--connect", endpoint) for i in range(args.publishers)]
         sent = [json.loads(p.communicate(timeout=600)[0].strip().splitlines()[-1]) for p in pubs]
         expected = sum(s["sent"] for s in sent)

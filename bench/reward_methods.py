@@ -7,9 +7,9 @@
 The log is the data set (a run with many queries over a large pool, e.g. ``pbrl local --env
 HalfCheetah-v5 --method prefppo --steps 50000 --budget 400 --set
 reward_service.acquisition=uniform``). For each teacher the logged queries are answered again
-(``labeler.offline.relabel_log``, as ``pbrl offline reward --teacher`` does), then for each method,
+(``offline.label.relabel_log``, as ``pbrl offline reward --teacher`` does), then for each method,
 label count N (the N most recent labels, none held out) and seed the ensemble is refit with the
-run's reward_service settings plus the method's switches (``reward_service.offline.refit``) and
+run's reward_service settings plus the method's switches (``offline.reward.refit``) and
 scored on pairs of logged segments that no query used, judged by the env reward, and by Pearson r
 of r̂ with the env reward over logged steps. Prints mean and 95% t-interval over seeds, writes the
 rows with --json and plots accuracy against labels per method and teacher. ``--quick``: labels
@@ -31,9 +31,9 @@ import json  # noqa: E402
 from bench._common import machine  # noqa: E402
 from bench.methods import interval  # noqa: E402
 from labeler.config import LabelerConfig  # noqa: E402
-from labeler.offline import relabel_log  # noqa: E402
+from offline.label import relabel_log  # noqa: E402
 from pbrl.config import from_dict  # noqa: E402
-from reward_service.offline import refit, service_config  # noqa: E402
+from offline.reward import refit, service_config  # noqa: E402
 
 METHODS = {
     "bt": {},

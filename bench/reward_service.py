@@ -40,11 +40,11 @@ sys.path[:1] = [str(REPO)]  # the repository root, not bench/ (see bench/_common
 
 from bench._common import free_port, machine, report, wait_for_port  # noqa: E402
 from pbrl import devices  # noqa: E402
-from pbrl import schema as S  # noqa: E402
-from pbrl.bus import Bus  # noqa: E402
+from pbrl.bus import schema as S  # noqa: E402
+from pbrl.bus.session import Bus  # noqa: E402
 from pbrl.config import BusConfig  # noqa: E402
-from pbrl.loadgen import make_chunk  # noqa: E402
-from pbrl.reward_nets import RewardEnsemble  # noqa: E402
+from pbrl.bus.loadgen import make_chunk  # noqa: E402
+from pbrl.nets.reward import RewardEnsemble  # noqa: E402
 from reward_service import acquisition as A  # noqa: E402
 from reward_service.config import RewardServiceConfig  # noqa: E402
 from reward_service.pool import SegmentPool  # noqa: E402

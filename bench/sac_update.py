@@ -182,8 +182,8 @@ def pbrl_loop(device: str, compile_: bool):
     from learner.config import SACConfig
     from learner.sac import SAC
     from learner.transitions import chunk_to_transitions
-    from pbrl.loadgen import make_chunk
-    from pbrl.policy_nets import spec_for_env
+    from pbrl.bus.loadgen import make_chunk
+    from pbrl.nets.policy import spec_for_env
 
     env = gym.make("HalfCheetah-v5")
     sac = SAC(spec_for_env(env, "sac", [HIDDEN, HIDDEN]),
@@ -231,8 +231,8 @@ def interleaved_rates(loops: dict, seconds: float, rounds: int, device: torch.de
 
 
 def learner_process_rate(seconds: float, threads: int, compile_: bool, logs: str) -> float:
-    from pbrl import schema as S
-    from pbrl.bus import Bus
+    from pbrl.bus import schema as S
+    from pbrl.bus.session import Bus
     from pbrl.config import BusConfig
 
     run = f"su{os.getpid()}{threads}"

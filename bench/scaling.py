@@ -45,7 +45,7 @@ import numpy as np  # noqa: E402
 
 from bench._common import Cluster, free_port, machine  # noqa: E402
 from bench.throughput import Observer, ints, learner_args, system_phase  # noqa: E402
-from pbrl.bus import Bus  # noqa: E402
+from pbrl.bus.session import Bus  # noqa: E402
 from pbrl.config import BusConfig  # noqa: E402
 
 LEARNER_UPDATES = ("--set", "sac.utd_ratio=0.002", "--set", "publish_every_updates=1")

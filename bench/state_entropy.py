@@ -4,7 +4,7 @@
 
 Times, on one torch thread, (a) one SAC update of pbrl's learner (256×256 nets, HalfCheetah sizes,
 the batch given) and (b) the intrinsic reward of that batch: exact k-th neighbour (k = 5) distance
-among ``--states`` buffer states (pbrl/state_entropy.py: cdist in blocks, then top-k), plus the
+among ``--states`` buffer states (pbrl/nets/state_entropy.py: cdist in blocks, then top-k), plus the
 draw of those states from the replay buffer. Goal: (b) below 20 % of (a).
 """
 
@@ -25,7 +25,7 @@ from tensordict import TensorDict  # noqa: E402
 from bench._common import machine, report  # noqa: E402
 from learner.config import SACConfig  # noqa: E402
 from learner.sac import SAC  # noqa: E402
-from pbrl.policy_nets import PolicySpec  # noqa: E402
+from pbrl.nets.policy import PolicySpec  # noqa: E402
 
 
 def timed(fn, repeats: int) -> float:

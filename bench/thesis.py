@@ -47,9 +47,9 @@ sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import machine  # noqa: E402
 from deploy.sweep import read_plan, read_run, run_finished  # noqa: E402
-from pbrl import schema as S  # noqa: E402
+from pbrl.bus import schema as S  # noqa: E402
 from pbrl import stats  # noqa: E402
-from pbrl.logfile import LogReader  # noqa: E402
+from pbrl.log.reader import LogReader  # noqa: E402
 
 CONTROL = "zero-label"   # the sweeps' setting with an untrained reward model and no labels
 EXPERIMENTS = {"cartpole": ("thesis_cartpole", 475.0), "lava": ("thesis_lava_gridworld", 0.95),

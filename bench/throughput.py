@@ -2,7 +2,7 @@
 
     python bench/throughput.py [--env HalfCheetah-v5] [--seconds 20] [--slice 5] [--quick] [--json PATH]
 
-Both sides use 1 torch thread a process, the SAC policy 256x256 of pbrl.policy_nets (one batched
+Both sides use 1 torch thread a process, the SAC policy 256x256 of pbrl.nets.policy (one batched
 ``act`` call a step for all of a process's envs, ExplorationType.RANDOM) and envs from pbrl.envs.
 
 1. System vs bare, per N actors (default N = 1, 2, 4, 4 envs each): the system is a router, a
@@ -46,8 +46,8 @@ sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 import numpy as np  # noqa: E402
 
 from bench._common import Cluster, cpu_seconds, machine, pin  # noqa: E402
-from pbrl import schema as S  # noqa: E402
-from pbrl.bus import Bus  # noqa: E402
+from pbrl.bus import schema as S  # noqa: E402
+from pbrl.bus.session import Bus  # noqa: E402
 from pbrl.config import BusConfig  # noqa: E402
 
 POLICY_HIDDEN = [256, 256]
@@ -75,7 +75,7 @@ def bare_worker(env_id: str, max_envs: int, seed: int, commands, results) -> Non
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from pbrl import envs
-    from pbrl.policy_nets import act, build_policy, spec_for_env
+    from pbrl.nets.policy import act, build_policy, spec_for_env
 
     torch.set_num_threads(1)
     es = [envs.make(env_id) for _ in range(max_envs)]
@@ -278,7 +278,7 @@ class Observer:
 def issue_certs(logs: str, configs: list[tuple[int, int]]) -> str:
     """A run CA and the certificates of every process the phases start (their ids as
     system_phase names them), for the router's access control."""
-    from pbrl import certs as C
+    from pbrl.security import certs as C
 
     certdir = os.path.join(logs, "certs")
     C.init(certdir)

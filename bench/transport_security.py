@@ -3,7 +3,7 @@
     python bench/transport_security.py [--seconds 20] [--slice 2] [--bytes 49152] [--quick] [--json PATH]
 
 Two routers run side by side: one plain (tcp/), one as pbrl launch runs it (pbrl router --acl:
-mutual TLS, zenoh's access control of pbrl/acl.py). Through each, an actor-identity session of
+mutual TLS, zenoh's access control of pbrl/security/acl.py). Through each, an actor-identity session of
 this process puts chunk-sized payloads on ``traj/actor-0`` through pbrl's cached publisher (as the
 actor does), and a learner-identity session receives them. The two take turns of ``--slice``
 seconds until each has had ``--seconds``; the figure is CPU-seconds (this process and the router)
@@ -23,8 +23,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:1] = [REPO]
 
 from bench._common import Cluster, cpu_seconds, machine  # noqa: E402
-from pbrl import certs as C  # noqa: E402
-from pbrl.bus import CACHE_CHUNKS, Bus  # noqa: E402
+from pbrl.security import certs as C  # noqa: E402
+from pbrl.bus.session import CACHE_CHUNKS, Bus  # noqa: E402
 from pbrl.config import BusConfig  # noqa: E402
 
 RUN = "transport"

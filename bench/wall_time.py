@@ -76,7 +76,7 @@ def cleanrl_run(env_id: str, steps: int, seed: int = 0) -> tuple[float, float]:
 def training_span_s(run_dir: str) -> float:
     """Seconds from the first logged chunk to the learner's final policy: the run without its
     start-up and shutdown."""
-    from pbrl.logfile import LogReader
+    from pbrl.log.reader import LogReader
 
     first = last = None
     with LogReader(os.path.join(run_dir, "log.mcap")) as log:

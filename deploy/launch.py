@@ -28,9 +28,9 @@ exit (status 0) ends the run; Ctrl-C stops every role in order, the recorder aft
 Each role's output goes to <out>/logs/<id>.log and the metrics to <out>/tensorboard/.
 
 Unless the file says ``insecure: true``, the run is private to its members (deploy/SECURITY.md):
-this command makes a run CA and one certificate per role and id in ``certs`` (pbrl.certs), sends
+this command makes a run CA and one certificate per role and id in ``certs`` (pbrl.security.certs), sends
 each host the CA certificate and its own roles' keys (never the CA key) over the host's prefix
-(ssh), starts the router with ``--acl`` (the access control of pbrl.acl) and every role with
+(ssh), starts the router with ``--acl`` (the access control of pbrl.security.acl) and every role with
 ``--certs``, so each joins over mutual TLS as ROLE/ID and may do only what its role may.
 """
 
@@ -49,8 +49,8 @@ from pathlib import Path
 from deploy.roles import ROLES
 from deploy.status import run_supervised
 from deploy.supervisor import Child, Supervision, Supervisor, on_host
-from pbrl import certs as C
-from pbrl.bus import Bus
+from pbrl.security import certs as C
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict, load_yaml
 
 

@@ -46,9 +46,9 @@ from deploy.supervisor import Supervision
 from labeler.config import TEACHERS, page_notice
 from learner.config import REWARDS
 from pbrl import envs
-from pbrl.bus import Bus
+from pbrl.bus.session import Bus
 from pbrl.config import ENV_SPEC, BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
-from pbrl.ports import free_port, wait_for_port, wait_for_socket
+from pbrl.bus.ports import free_port, wait_for_port, wait_for_socket
 
 # a unix socket's path must fit sockaddr_un (108 bytes with its terminating NUL)
 MAX_SOCKET_PATH = 107
@@ -80,7 +80,7 @@ class LocalConfig(Supervision):
         if not envs.registered(self.env):
             raise ConfigError(f"local.env {self.env!r} is not an env pbrl can build: a registered "
                               "gymnasium id, dmc:DOMAIN-TASK (e.g. dmc:walker-walk), "
-                              "metaworld:TASK-v3 (e.g. metaworld:button-press-v3); pbrl/envs.py "
+                              "metaworld:TASK-v3 (e.g. metaworld:button-press-v3); pbrl/envs/__init__.py "
                               "lists what else")
         if self.method not in METHODS:
             raise ConfigError(f"local.method {self.method!r} is not one of {', '.join(METHODS)}")
@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="run id (default local-<date>-<time>)")
     p.add_argument("--runs-dir", help="where run folders go (default runs)")
     p.add_argument("--env", help="env: a gymnasium id, dmc:DOMAIN-TASK, metaworld:TASK-v3 "
-                                 "(default Pendulum-v1; pbrl/envs.py says what else)")
+                                 "(default Pendulum-v1; pbrl/envs/__init__.py says what else)")
     p.add_argument("--env-kwargs", metavar="JSON", help="keyword arguments of the env, e.g. "
                    "'{\"forward_reward_weight\": 2.0}'")
     p.add_argument("--env-wrapper", action="append", default=[], metavar="NAME|JSON",
@@ -347,7 +347,7 @@ def references(env: str, steps: int, reward: str, final: float, random: float | 
 
 
 def report(local: LocalConfig, run_dir: Path, outcome: str, summary: dict, learner: dict) -> None:
-    from pbrl.logfile import LogError, LogReader
+    from pbrl.log.reader import LogError, LogReader
 
     print(f"\nrun {local.run}: {outcome}")
     for key, label in (("env_steps", "env steps"), ("updates", "updates"), ("labels", "labels"),

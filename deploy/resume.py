@@ -23,7 +23,7 @@ from pathlib import Path
 from deploy.local import LocalConfig, run_local
 from deploy.roles import config_sections
 from pbrl.config import ConfigError, from_dict
-from pbrl.logfile import LogReader
+from pbrl.log.reader import LogReader
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,9 +21,9 @@ from rich.table import Table
 
 from deploy.roles import ROLES
 from deploy.supervisor import Supervisor
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.bus.session import Bus
 
 # scalars kept out of TensorBoard: counters that only say the process is alive
 _TB_SKIP = {"granted_chunks", "chunks", "policy_version", "pending_chunks"}

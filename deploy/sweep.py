@@ -56,7 +56,7 @@ in parallel would start its router twice on one endpoint: with --parallel above 
 file may not have a router role (start one ``pbrl router`` for all runs; run ids keep their keys
 apart).
 
-``pbrl sweep report DIR`` reads every finished run's log (pbrl.logfile.LogReader): the evaluator's
+``pbrl sweep report DIR`` reads every finished run's log (pbrl.log.reader.LogReader): the evaluator's
 evaluations (``eval_return``: the true return; ``eval_success`` where the env reports success;
 env steps) and the labels the reward service held at each (its acks' ``labels_total`` and its
 metrics' ``labels``). Per setting, over its seeds: the final return, the area under the curve
@@ -409,7 +409,7 @@ def _total_env_steps(config: dict | None, run_dir: Path) -> int:
     try:
         return int(config["learner"]["total_env_steps"])
     except (KeyError, TypeError, ValueError):
-        from pbrl.logfile import LogError
+        from pbrl.log.reader import LogError
 
         raise LogError(f"{run_dir}: neither the log's config nor config.yaml gives "
                        "learner.total_env_steps: cannot tell whether the learner finished") from None
@@ -417,9 +417,9 @@ def _total_env_steps(config: dict | None, run_dir: Path) -> int:
 
 def read_run(run_dir: str | Path) -> RunCurve:
     """The evaluations in a run's log (all segments; the evaluator's, or the learner's own), each with the labels the reward
-    service held when it was logged. Raises pbrl.logfile.LogError for a log that cannot be read
+    service held when it was logged. Raises pbrl.log.reader.LogError for a log that cannot be read
     (missing, or a segment whose recorder was killed)."""
-    from pbrl.logfile import LogReader
+    from pbrl.log.reader import LogReader
 
     run_dir = Path(run_dir)
     labels = 0
@@ -451,7 +451,7 @@ def read_run(run_dir: str | Path) -> RunCurve:
 
 
 def run_finished(run_dir: Path) -> bool:
-    from pbrl.logfile import LogError
+    from pbrl.log.reader import LogError
 
     if not (run_dir / "log.mcap").exists():
         return False
@@ -733,7 +733,7 @@ class SweepRunner:
     def _ended(self, r: _Running) -> bool:
         """Whether the run that ended finished (its log says so), with a line saying how it ended."""
         from deploy.supervisor import log_tail
-        from pbrl.logfile import LogError
+        from pbrl.log.reader import LogError
 
         run_dir = self.out_dir / r.planned.run
         took = f"{time.monotonic() - r.started:,.0f} s"
@@ -831,7 +831,7 @@ class SweepReport:
 
 def collect(sweep_dir: Path, threshold: float | None = None, resamples: int = stats.DEFAULT_RESAMPLES,
             seed: int = stats.DEFAULT_SEED) -> SweepReport:
-    from pbrl.logfile import LogError
+    from pbrl.log.reader import LogError
 
     sweep_dir = Path(sweep_dir)
     plan = read_plan(sweep_dir)

@@ -6,9 +6,9 @@ from __future__ import annotations
 import argparse
 
 from deploy.status import RunMonitor
-from pbrl.bus import Bus
+from pbrl.bus.session import Bus
 from pbrl.config import ConfigError, add_bus_arguments, bus_config_from_args
-from pbrl.logfile import LogReader
+from pbrl.log.reader import LogReader
 from pbrl.process import StopSignal
 
 

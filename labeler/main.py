@@ -23,11 +23,11 @@ from __future__ import annotations
 import logging
 import time
 
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus.session import Bus, BusClosed
 from pbrl.config import ConfigError, bus_config_from_args
 from pbrl.process import StopSignal, role_config, role_parser
-from pbrl.schema import Choice, ProcessStatus
-from pbrl.topics import check_name
+from pbrl.bus.schema import Choice, ProcessStatus
+from pbrl.bus.topics import check_name
 
 from labeler.config import TEACHERS, LabelerConfig
 from labeler.queries import QueryDesk

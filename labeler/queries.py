@@ -23,10 +23,10 @@ import threading
 import time
 from dataclasses import dataclass
 
-from pbrl.bus import CACHE_SMALL, Bus, BusClosed, Publisher
-from pbrl.schema import Label, LabelAck, PreferenceQuery
-from pbrl.topics import check_name, owns_labeler
-from pbrl.validate import check_query
+from pbrl.bus.session import CACHE_SMALL, Bus, BusClosed, Publisher
+from pbrl.bus.schema import Label, LabelAck, PreferenceQuery
+from pbrl.bus.topics import check_name, owns_labeler
+from pbrl.bus.validate import check_query
 
 log = logging.getLogger(__name__)
 

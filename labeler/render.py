@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pbrl.schema import Segment, unpack
+from pbrl.bus.schema import Segment, unpack
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 # classic control draws with pygame: no display, no sound, no "XDG_RUNTIME_DIR" complaints

@@ -1,7 +1,7 @@
 """Scripted teachers: BPref's "irrational" teachers as seeded functions of two segments' rewards.
 
 A teacher compares σ⁰ (left) and σ¹ (right) from the per-step rewards r⁰, r¹ [H] and answers a
-:class:`~pbrl.schema.Choice`. With R = Σ_t r_t (the segment return):
+:class:`~pbrl.bus.schema.Choice`. With R = Σ_t r_t (the segment return):
 
     oracle      LEFT if R⁰ > R¹, RIGHT if R⁰ < R¹, EQUAL on an exact tie
     stochastic  LEFT with probability sigmoid(β·(R⁰ − R¹)), else RIGHT
@@ -36,7 +36,7 @@ import numpy as np
 
 from labeler.config import SCRIPTED, LabelerConfig
 from pbrl.config import ConfigError
-from pbrl.schema import Choice, PreferenceQuery, Segment, unpack
+from pbrl.bus.schema import Choice, PreferenceQuery, Segment, unpack
 
 
 def segment_return(rewards: np.ndarray, gamma: float = 1.0) -> float:

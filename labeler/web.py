@@ -62,10 +62,10 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus.session import Bus, BusClosed
 from pbrl.config import ConfigError
 from pbrl.process import StopSignal
-from pbrl.schema import Choice, PreferenceQuery
+from pbrl.bus.schema import Choice, PreferenceQuery
 
 from labeler.config import LabelerConfig, default_token_file, is_loopback, page_url
 from labeler.queries import QueryDesk
@@ -170,7 +170,7 @@ def page_tls(cfg: LabelerConfig, certs: str, labeler_id: str) -> PageTLS | None:
     plain_http = ("--insecure-http serves it over plain HTTP instead, where anyone on the network "
                   "can read the token and the labels")
     if certs:
-        from pbrl.certs import cert_paths
+        from pbrl.security.certs import cert_paths
 
         cert, key = cert_paths(certs, "labeler", labeler_id)
         issue = f"pbrl certs issue {certs} --role labeler --id {labeler_id} --host {address}"

@@ -34,7 +34,7 @@ class SACConfig:
     alpha_init: float = 1.0
     target_entropy: float | None = None  # None: -action_dim
     # PEBBLE's unsupervised pre-training: after learning_starts, this many env steps of updates on
-    # the state-entropy reward log(1 + ‖s' − s'_k‖) (pbrl/state_entropy.py); 0: off
+    # the state-entropy reward log(1 + ‖s' − s'_k‖) (pbrl/nets/state_entropy.py); 0: off
     unsup_steps: int = 0
     unsup_k: int = 5                 # the k of the k-th nearest neighbour
     unsup_states: int = 10_000       # buffer states drawn as the neighbours of each batch

@@ -32,11 +32,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from learner.config import EvaluatorConfig
 from learner.rewards import RewardModelSource, UntrainedReward
 from pbrl import envs
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.bus.session import Bus, BusClosed
 from pbrl.config import bus_config_from_args
-from pbrl.policy_nets import act, from_message
+from pbrl.nets.policy import act, from_message
 from pbrl.process import StopSignal, role_parser, role_section
 
 log = logging.getLogger(__name__)

@@ -34,10 +34,10 @@ from learner.rewards import RewardModelSource, UntrainedReward, relabel_buffer, 
 from learner.sac import SAC
 from learner.transitions import chunk_to_transitions
 from pbrl import envs
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.bus import CACHE_MODELS, Bus
-from pbrl.policy_nets import PolicySpec, from_message, state_message, to_message
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.bus.session import CACHE_MODELS, Bus
+from pbrl.nets.policy import PolicySpec, from_message, state_message, to_message
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ class Algorithm(Protocol):
 
     A new algorithm is one file with a class like this, an entry in ``ALGORITHMS`` and its
     hyperparameter section (named as the entry) in :class:`learner.config.LearnerConfig`; a new
-    kind of policy network also needs its builder in pbrl/policy_nets.py, which the actors share.
+    kind of policy network also needs its builder in pbrl/nets/policy.py, which the actors share.
     The shell loop: while ``can_take()``, each queued chunk that the algorithm ``accepts`` is
     labeled with the run's reward and ``add``-ed (refused ones count as discarded steps); while
     ``update_due()``, ``update`` runs, and every ``updates_per_version`` updates the policy goes
@@ -356,8 +356,8 @@ class Learner:
         """Continue a run from its log: the last published policy weights, and (an algorithm with
         a replay buffer) every logged transition in the buffer, labeled by the current reward
         model; the algorithm then owes ``resume_warmup_updates`` at once."""
-        from pbrl.logfile import LogReader
-        from pbrl.policy_nets import from_message
+        from pbrl.log.reader import LogReader
+        from pbrl.nets.policy import from_message
 
         last = None
         steps = 0
@@ -420,7 +420,7 @@ class Learner:
             self.save_weights(self.cfg.save_weights)
 
     def save_weights(self, path: str) -> None:
-        """The current policy as an encoded PolicyWeights message (``pbrl.policy_nets.from_message``
+        """The current policy as an encoded PolicyWeights message (``pbrl.nets.policy.from_message``
         rebuilds it), written atomically."""
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,7 @@ import logging
 
 from learner.config import LearnerConfig
 from learner.learner import ALGORITHMS, Learner
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus.session import Bus, BusClosed
 from pbrl.config import bus_config_from_args
 from pbrl.process import StopSignal, role_config, role_parser
 

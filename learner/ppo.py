@@ -10,7 +10,7 @@ objective.
 PrefPPO as in Christiano et al. 2017, with CleanRL's ppo_continuous_action normalisations:
 
 - Observations (``obs_norm``): a running mean/std normaliser that is the first layer of the policy
-  (pbrl/policy_nets.py), so its statistics travel with the weights and the actors act with them;
+  (pbrl/nets/policy.py), so its statistics travel with the weights and the actors act with them;
   the critic shares the very same module. Each update first merges the rollout's observations
   into the statistics, which then stay fixed through the update's epochs.
 - Rewards (``reward_norm``): the reward trained on (r̂ or the env's) is divided by the running
@@ -33,7 +33,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from learner.config import LearnerConfig, PPOConfig
-from pbrl.policy_nets import PolicySpec, RunningMeanStd, build_policy, obs_normaliser, spec_for_env
+from pbrl.nets.policy import PolicySpec, RunningMeanStd, build_policy, obs_normaliser, spec_for_env
 
 REWARD_CLIP = 10.0  # CleanRL clips the normalised reward to ±10
 REWARD_EPS = 1e-8

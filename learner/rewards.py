@@ -7,7 +7,7 @@
   members and sizes, seeded) that never sees a label; what a preference run is compared with to
   show what its labels bought.
 
-A Preference Transformer (pbrl.preference_transformer; offline refits) rewards a step given the
+A Preference Transformer (pbrl.nets.preference_transformer; offline refits) rewards a step given the
 steps before it in its episode: :func:`label_with` then needs each transition's episode,
 ``episode`` and ``episode_step`` (:func:`add_episode_keys`), and runs every step's window.
 
@@ -26,11 +26,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.bus import Bus
-from pbrl.preference_transformer import PreferenceTransformerEnsemble, episode_key, episode_windows, window_rewards
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.bus.session import Bus
+from pbrl.nets.preference_transformer import PreferenceTransformerEnsemble, episode_key, episode_windows, window_rewards
+from pbrl.nets.reward import RewardEnsemble
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +117,7 @@ EPISODE_KEYS = ("episode", "episode_step")
 
 def add_episode_keys(td: TensorDict, chunk: S.TrajectoryChunk) -> TensorDict:
     """Add ``episode`` (int64 [T], a key of the step's episode unique across the run:
-    pbrl.preference_transformer.episode_key) and ``episode_step`` (int64 [T]) to the transitions
+    pbrl.nets.preference_transformer.episode_key) and ``episode_step`` (int64 [T]) to the transitions
     ``td`` made from ``chunk`` (learner.transitions.chunk_to_transitions)."""
     episode_ids = S.unpack(chunk.episode_id, "episode_id")
     td["episode"] = torch.from_numpy(episode_key(chunk.header.source_id, chunk.header.incarnation,

@@ -14,7 +14,7 @@ the ratio holds however fast the actors run.
 The field's variants are switches of :class:`learner.config.SACConfig`:
 
 - PEBBLE's unsupervised pre-training (``unsup_steps``): from ``learning_starts`` on, updates train
-  on the state-entropy reward (pbrl/state_entropy.py) instead of the stored one, for
+  on the state-entropy reward (pbrl/nets/state_entropy.py) instead of the stored one, for
   ``unsup_steps`` env steps and until a reward model has labeled the buffer; then the critics are
   reinitialised (``reset_critic``), as PEBBLE does once the learned reward takes over.
 - RUNE (``rune_beta0``): each sampled batch trains on r̂_mean + β_t · r̂_std, the ensemble's std
@@ -40,8 +40,8 @@ from torchrl.modules import MLP, ValueOperator
 
 from learner.config import LearnerConfig, SACConfig
 from pbrl import devices
-from pbrl.state_entropy import StateEntropyReward
-from pbrl.policy_nets import PolicySpec, build_policy, spec_for_env
+from pbrl.nets.state_entropy import StateEntropyReward
+from pbrl.nets.policy import PolicySpec, build_policy, spec_for_env
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from pbrl import schema as S
+from pbrl.bus import schema as S
 
 
 def chunk_to_transitions(chunk: S.TrajectoryChunk, topic: str = "") -> TensorDict:

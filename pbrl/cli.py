@@ -15,8 +15,8 @@ from pbrl.config import ConfigError
 # command -> ("module:function" taking the rest of the command line, one-line help); a two-word
 # command is an action of the group named by its first word (GROUPS)
 COMMANDS = {
-    "router": ("pbrl.router:main", "a zenoh router every other process can connect to"),
-    "certs": ("pbrl.certs:main", "a run CA and per-role certificates (init, issue, list)"),
+    "router": ("pbrl.bus.router:main", "a zenoh router every other process can connect to"),
+    "certs": ("pbrl.security.certs:main", "a run CA and per-role certificates (init, issue, list)"),
     "actor": ("actors.main:main", "step environments and publish trajectory chunks"),
     "learner": ("learner.main:main", "train SAC or PPO on the actors' chunks, publish weights"),
     "evaluator": ("learner.evaluator:main", "evaluate the learner's policies as they are published"),
@@ -25,25 +25,25 @@ COMMANDS = {
     "local": ("deploy.local:main", "a whole preference-learning run on this host, one process per role"),
     "launch": ("deploy.launch:main", "start the roles of a cluster file on their hosts and supervise them"),
     "resume": ("deploy.resume:main", "continue a stopped or crashed pbrl local run from its log"),
-    "record": ("pbrl.recorder:main", "record every message of a run to an MCAP file"),
-    "replay": ("pbrl.replay:main", "play a recorded run back onto the bus under a new run id"),
-    "offline reward": ("reward_service.offline:main", "refit the reward ensemble from the logged labels"),
-    "offline import": ("pbrl.offline_import:main",
+    "record": ("pbrl.log.recorder:main", "record every message of a run to an MCAP file"),
+    "replay": ("pbrl.log.replay:main", "play a recorded run back onto the bus under a new run id"),
+    "offline reward": ("offline.reward:main", "refit the reward ensemble from the logged labels"),
+    "offline import": ("offline.imports:main",
                        "import a Minari data set as a log, or preference labels into a log"),
-    "offline label": ("labeler.offline:main",
+    "offline label": ("offline.label:main",
                       "a scripted teacher labels N random segment pairs of a log's steps"),
-    "offline policy": ("learner.offline:main",
+    "offline policy": ("offline.policy:main",
                        "train a policy offline (IQL, CQL, IPL or CPL) on the logged transitions"),
-    "offline compare": ("pbrl.offline_compare:main",
+    "offline compare": ("offline.compare:main",
                         "the offline methods on one log and label set, over seeds: a table"),
     "tensorboard": ("deploy.tensorboard:main",
                     "TensorBoard scalars of a live run (--run) or of a log (FILE)"),
-    "report": ("pbrl.report:main", "PNG plots and a text summary of a run from its log"),
+    "report": ("pbrl.log.report:main", "PNG plots and a text summary of a run from its log"),
     "sweep": ("deploy.sweep:main", "a grid of pbrl local runs (settings x seeds), resumable"),
     "sweep report": ("deploy.sweep:report_main",
                      "per setting over seeds: returns, AUC, success (mean, CI, IQM); PNG curves"),
-    "log info": ("pbrl.logfile:info_main", "topics, message counts, time span, config"),
-    "log recover": ("pbrl.logfile:recover_main",
+    "log info": ("pbrl.log.reader:info_main", "topics, message counts, time span, config"),
+    "log recover": ("pbrl.log.reader:recover_main",
                     "rewrite a killed recorder's file as a valid indexed one"),
     "state repair": ("reward_service.repair:main", "rewrite a damaged journal with every intact "
                                                    "record, keeping the original beside it"),
@@ -96,8 +96,8 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    from pbrl.logfile import LogError
-    from pbrl.schema import MessageError
+    from pbrl.log.reader import LogError
+    from pbrl.bus.schema import MessageError
 
     rest = argv[1:] if verbose else argv
     found = command_of(rest)

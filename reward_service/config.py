@@ -31,7 +31,7 @@ class RewardServiceConfig:
     max_predict_rows: int = 100_000    # rows of one reward/predict request
 
     # the model: K MLP members r̂(s,a), or r̂(s) with state_only; or (model: transformer, offline
-    # refits only: pbrl offline reward / policy) K Preference Transformers (pbrl.preference_transformer)
+    # refits only: pbrl offline reward / policy) K Preference Transformers (pbrl.nets.preference_transformer)
     model: str = "mlp"                 # mlp | transformer
     ensemble_size: int = 3
     hidden_sizes: list = field(default_factory=lambda: [64, 64])

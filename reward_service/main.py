@@ -26,10 +26,10 @@ from pathlib import Path
 import torch
 
 from pbrl import devices
-from pbrl.bus import Bus
+from pbrl.bus.session import Bus
 from pbrl.config import bus_config_from_args
 from pbrl.process import EXIT_STOP_RUN, StopSignal, role_config, role_parser
-from pbrl.logfile import LogError
+from pbrl.log.reader import LogError
 from reward_service.config import RewardServiceConfig
 from reward_service.resume import seed_state_from_log
 from reward_service.service import ROLE, RewardService, check_online

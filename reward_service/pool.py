@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbrl.schema import Segment, TrajectoryChunk, pack, unpack
+from pbrl.bus.schema import Segment, TrajectoryChunk, pack, unpack
 
 
 class PoolError(ValueError):

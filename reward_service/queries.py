@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pbrl.schema import Choice, Label, PreferenceQuery, encode, label_value
-from pbrl.topics import owns_labeler
+from pbrl.bus.schema import Choice, Label, PreferenceQuery, encode, label_value
+from pbrl.bus.topics import owns_labeler
 from reward_service.config import RewardServiceConfig
 from reward_service.store import LABEL, LEASE, QUERY, StateStore
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pbrl.logfile import LogReader
-from pbrl.schema import encode
-from reward_service.offline import read_labels
+from pbrl.log.reader import LogReader
+from pbrl.bus.schema import encode
+from offline.reward import read_labels
 from reward_service.store import LABEL, QUERY, StateStore
 
 

@@ -14,12 +14,12 @@ import numpy as np
 import torch
 
 from pbrl import devices
-from pbrl import validate as V
-from pbrl.bus import CACHE_MODELS, CACHE_SMALL, Bus, BusClosed
+from pbrl.bus import validate as V
+from pbrl.bus.session import CACHE_MODELS, CACHE_SMALL, Bus, BusClosed
 from pbrl.config import ConfigError
 from pbrl.process import StopSignal
-from pbrl.reward_nets import RewardEnsemble
-from pbrl.schema import (
+from pbrl.nets.reward import RewardEnsemble
+from pbrl.bus.schema import (
     Label,
     LabelAck,
     MessageError,
@@ -34,7 +34,7 @@ from pbrl.schema import (
     pack,
     unpack,
 )
-from pbrl.topics import check_name
+from pbrl.bus.topics import check_name
 from reward_service import acquisition
 from reward_service.config import RewardServiceConfig
 from reward_service.pool import PoolError, SegmentPool

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pbrl.schema import Label, PreferenceQuery, decode
+from pbrl.bus.schema import Label, PreferenceQuery, decode
 
 log = logging.getLogger(__name__)
 

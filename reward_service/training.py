@@ -4,7 +4,7 @@
 
 optionally under the random-answer error model P = (1 - ε) P̂ + ε/2. Labels y are P[σ⁰ ≻ σ¹]:
 1, 0 or 0.5 for a tie. With ``model: transformer`` (offline refits) R_k is member k's Preference
-Transformer score S(σ) (pbrl.preference_transformer); all below applies to it but RIME's warm
+Transformer score S(σ) (pbrl.nets.preference_transformer); all below applies to it but RIME's warm
 start. Each member trains on its own bootstrap resample of the training labels (or all of them) in
 its own minibatch order; held-out labels are never trained on, and never choose
 anything: with early stopping a fixed share of the *training* labels (``early_stopping_fraction``,
@@ -35,7 +35,7 @@ tests/test_reward_methods.py); β_t falls linearly from ``rime_beta_max`` at the
 ``rime_beta_min`` at the last epoch of the fit (the paper's code decays it over its first 60
 reward-update epochs of a run; the service refits from scratch, so each fit is one such run).
 RIME's warm start (:func:`warm_start`, ``rime_warm_start_steps``) regresses the ensemble on the
-normalised k-NN state-entropy reward of pooled steps (pbrl.state_entropy, the learner's PEBBLE
+normalised k-NN state-entropy reward of pooled steps (pbrl.nets.state_entropy, the learner's PEBBLE
 reward) when the first preference fit is due; that fit fine-tunes the warm-started net whatever
 ``retrain`` says. Later fits follow ``retrain``: with "finetune" the whole chain descends from the
 warm start, with "scratch" (the default) only the first fit does, which is the move from
@@ -57,10 +57,10 @@ import numpy as np
 import torch
 
 from pbrl import devices
-from pbrl.preference_transformer import PreferenceTransformerEnsemble
-from pbrl.reward_nets import RewardEnsemble, flat_inputs
-from pbrl.schema import PreferenceQuery, unpack
-from pbrl.state_entropy import StateEntropyReward
+from pbrl.nets.preference_transformer import PreferenceTransformerEnsemble
+from pbrl.nets.reward import RewardEnsemble, flat_inputs
+from pbrl.bus.schema import PreferenceQuery, unpack
+from pbrl.nets.state_entropy import StateEntropyReward
 from reward_service.config import RewardServiceConfig
 
 
@@ -558,7 +558,7 @@ def set_output_normaliser(model: RewardEnsemble, inputs: torch.Tensor) -> None:
 
 def set_output_normaliser_from(model: RewardModel, member_rewards: torch.Tensor) -> None:
     """Zero mean, unit std of the ensemble mean of raw rewards [K, S] (any model's, e.g. a
-    Preference Transformer's over episode windows: pbrl.preference_transformer.window_rewards)."""
+    Preference Transformer's over episode windows: pbrl.nets.preference_transformer.window_rewards)."""
     mean_reward = member_rewards.mean(0)
     std = mean_reward.std(unbiased=False).item() if len(mean_reward) > 1 else 0.0
     model.norm_mean = mean_reward.mean().item() if len(mean_reward) else 0.0
@@ -587,7 +587,7 @@ class WarmStartData:
 
 def intrinsic_reward(states: np.ndarray, refs: np.ndarray, k: int) -> np.ndarray:
     """The normalised state-entropy reward of ``states`` [S, obs_dim] among ``refs`` [R, obs_dim]:
-    PEBBLE's r_int = log(1 + ‖s − s_k‖) divided by its std (pbrl.state_entropy, the learner's), less
+    PEBBLE's r_int = log(1 + ‖s − s_k‖) divided by its std (pbrl.nets.state_entropy, the learner's), less
     its mean over ``states``."""
     r = StateEntropyReward(k)(torch.as_tensor(states, dtype=torch.float32).reshape(len(states), -1),
                               torch.as_tensor(refs, dtype=torch.float32).reshape(len(refs), -1))

@@ -12,9 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from pbrl.ports import free_port, wait_for_port  # noqa: F401  (the tests import them from here)
+from pbrl.bus.ports import free_port, wait_for_port  # noqa: F401  (the tests import them from here)
 
 REPO = Path(__file__).resolve().parents[1]
+# MuJoCo renders headless in every test, as the labeling page does (labeler/render.py), whichever
+# test first imports mujoco
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 class Processes:

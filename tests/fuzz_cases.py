@@ -4,7 +4,7 @@ specs, out-of-range enums and steps, negative stamps, 12 MiB payloads).
 
 ``topic_cases(rng)`` -> {relative key: [payload, ...]} to put; ``query_cases(rng)`` ->
 [(relative key, parameters, payload or None)] to ask. Every case is built here from the wire
-format up, independently of the checks in pbrl/validate.py.
+format up, independently of the checks in pbrl/bus/validate.py.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import json
 
 import numpy as np
 
-from pbrl import schema as S
-from pbrl.loadgen import make_chunk
+from pbrl.bus import schema as S
+from pbrl.bus.loadgen import make_chunk
 
 BIG = 12 << 20
 U64_MAX = (1 << 64) - 1

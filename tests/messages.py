@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pbrl import schema as S
-from pbrl.loadgen import make_chunk
+from pbrl.bus import schema as S
+from pbrl.bus.loadgen import make_chunk
 
 
 def segment(rng: np.random.Generator, h: int = 50) -> S.Segment:

@@ -8,9 +8,9 @@ import time
 import pytest
 import zenoh
 
-from pbrl import certs as C
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.security import certs as C
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig, ConfigError
 
 from conftest import free_port, wait_for_port

@@ -9,8 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
 
 EVAL = re.compile(r"eval return (-?[\d.]+)")

@@ -7,10 +7,10 @@ import time
 import numpy as np
 import pytest
 
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig, ConfigError
-from pbrl.topics import schema_for
+from pbrl.bus.topics import schema_for
 
 from conftest import free_port, wait_for_port
 from messages import examples
@@ -128,7 +128,7 @@ def test_close_does_not_hang_with_a_reader_blocked(run_id):
     """A consumer waiting on an inbox is released when the session closes."""
     import threading
 
-    from pbrl.bus import BusClosed
+    from pbrl.bus.session import BusClosed
 
     bus = Bus(BusConfig(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{free_port()}"]),
               run_id, role="tester", process_id="t")

@@ -21,9 +21,9 @@ from learner.evaluator import evaluate
 from conftest import REPO
 from pbrl import envs
 from pbrl.config import ConfigError
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.logfile import LogReader
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.log.reader import LogReader
 
 KINDS = ["Hopper-v5", "dmc:walker-walk", "metaworld:button-press-v3", "MiniGrid-LavaGapS5-v0",
          "pbrl/LavaGrid-v0", "CartPole-v1",

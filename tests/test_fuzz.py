@@ -13,8 +13,8 @@ import yaml
 
 import fuzz_cases as F
 from conftest import TINY, accepted_labels, child_pid, wait_for
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
 
 ROLES = {"recorder": "recorder", "reward-service": "reward-service", "learner": "learner",

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from pbrl import gridworld
-from pbrl.gridworld import LavaGridEnv
+from pbrl.envs import gridworld
+from pbrl.envs.gridworld import LavaGridEnv
 
 UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
 START, GOAL, LAVA = (0, 0), (3, 0), (2, 1)

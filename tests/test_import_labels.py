@@ -1,4 +1,4 @@
-"""Importing a preference label file into a pbrl log (pbrl.import_labels)."""
+"""Importing a preference label file into a pbrl log (offline.import_labels)."""
 
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbrl import schema as S
-from pbrl.import_labels import LabelImportError, import_labels, main
-from pbrl.logfile import LogError, LogReader, segments
-from pbrl.recorder import LogWriter
-from reward_service import offline
+from pbrl.bus import schema as S
+from offline.import_labels import LabelImportError, import_labels, main
+from pbrl.log.reader import LogError, LogReader, segments
+from pbrl.log.recorder import LogWriter
+from offline import reward as offline
 
 RUN = "imp-run"
 H = 10          # segment length of the label files
@@ -373,9 +373,9 @@ def test_csv_indices_name_the_flattened_steps_of_an_imported_minari_data_set(tmp
     h5py = pytest.importorskip("h5py")
     from test_import_minari import _make_dataset
 
-    from pbrl.import_labels import import_labels
-    from pbrl.import_minari import import_minari
-    from pbrl.logfile import LogReader
+    from offline.import_labels import import_labels
+    from offline.import_minari import import_minari
+    from pbrl.log.reader import LogReader
 
     dataset = _make_dataset(tmp_path / "datasets")
     log = tmp_path / "log.mcap"
@@ -411,7 +411,7 @@ def index_of(truth: Truth, seg: S.Segment) -> int:
 
 def test_a_scripted_teacher_labels_random_pairs_of_the_logs_segments(truth):
     from labeler.config import LabelerConfig
-    from labeler.offline import label_log
+    from offline.label import label_log
 
     before = digest(truth.log / "log.mcap")
     out = label_log(str(truth.log), LabelerConfig(teacher="oracle"), pairs=30, segment=H, seed=3)
@@ -437,7 +437,7 @@ def test_a_scripted_teacher_labels_random_pairs_of_the_logs_segments(truth):
 
 
 def test_offline_label_refuses_a_second_run_under_one_annotator_and_too_long_segments(truth, capsys):
-    from labeler.offline import main as label_main
+    from offline.label import main as label_main
 
     assert label_main([str(truth.log), "--pairs", "5", "--segment", str(H)]) == 0
     assert "labeled 5 pairs of 10-step segments" in capsys.readouterr().out

@@ -23,12 +23,12 @@ pytest.importorskip("minari")
 h5py = pytest.importorskip("h5py")
 
 from conftest import REPO  # noqa: E402
-from learner.offline import logged_transitions  # noqa: E402
+from offline.policy import logged_transitions  # noqa: E402
 from learner.transitions import chunk_to_transitions  # noqa: E402
 from pbrl.config import ConfigError  # noqa: E402
-from pbrl.import_minari import import_minari, main  # noqa: E402
-from pbrl.logfile import LogReader, format_info  # noqa: E402
-from pbrl.schema import unpack  # noqa: E402
+from offline.import_minari import import_minari, main  # noqa: E402
+from pbrl.log.reader import LogReader, format_info  # noqa: E402
+from pbrl.bus.schema import unpack  # noqa: E402
 from reward_service.pool import SegmentPool  # noqa: E402
 
 LENGTHS = (50, 37, 70, 5, 64, 30)    # TimeLimit cuts; 256 steps in all
@@ -162,7 +162,7 @@ def test_the_offline_readers_take_the_log(dataset, imported):
     assert int(data["next", "done"].sum()) == len(LENGTHS)
     assert int(data["next", "terminated"].sum()) == 1
     from reward_service.config import RewardServiceConfig
-    from reward_service.offline import service_config
+    from offline.reward import service_config
 
     assert service_config(str(out), {}, "cpu").env == "Pendulum-v1"
     pool = SegmentPool(25, 64, RewardServiceConfig().short_tail)

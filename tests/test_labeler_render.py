@@ -16,8 +16,8 @@ import pytest
 from PIL import Image
 
 from pbrl import envs
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
 from labeler.render import ClipRenderer
 from procs.query_server import parse_parameters

@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
-from pbrl.logfile import LogReader
+from pbrl.log.reader import LogReader
 
 from procs.query_server import make_queries
 

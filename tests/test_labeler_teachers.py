@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pbrl.config import ConfigError, from_dict
-from pbrl.schema import Choice, PreferenceQuery, pack
+from pbrl.bus.schema import Choice, PreferenceQuery, pack
 
 from labeler.teachers import LabelerConfig, Teacher, choose, key_rng, segment_return
 
@@ -95,7 +95,7 @@ def test_equal_threshold_answers_equal_for_close_returns():
     assert 0.2 < close.mean() < 0.8
     assert np.all(got[close] == Choice.EQUAL)
     np.testing.assert_array_equal(got[~close], oracle(r0, r1)[~close])
-    from pbrl.schema import label_value
+    from pbrl.bus.schema import label_value
 
     assert label_value(Choice.EQUAL) == 0.5
 

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from pbrl import certs
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.security import certs
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig, ConfigError
 
 from conftest import free_port, wait_for_port

@@ -16,7 +16,7 @@ import yaml
 from conftest import ip, netns_unavailable
 from deploy.launch import SSH, load_cluster
 from pbrl.config import ConfigError
-from pbrl.logfile import LogReader
+from pbrl.log.reader import LogReader
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,16 +9,16 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-import pbrl.state_entropy as state_entropy
+import pbrl.nets.state_entropy as state_entropy
 from learner.config import LearnerConfig, SACConfig
 from learner.learner import Learner
 from learner.rewards import UntrainedReward
 from learner.sac import SAC
-from pbrl.bus import Bus
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
-from pbrl.policy_nets import PolicySpec
-from pbrl.reward_nets import RewardEnsemble
-from pbrl.validate import EnvSpec
+from pbrl.nets.policy import PolicySpec
+from pbrl.nets.reward import RewardEnsemble
+from pbrl.bus.validate import EnvSpec
 
 from conftest import free_port
 from test_learner_relabel import snapshot

@@ -12,11 +12,11 @@ from tensordict import TensorDict
 from learner.config import SACConfig
 from learner.rewards import RewardModelSource, relabel_buffer, relabel_stale
 from learner.sac import SAC
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
-from pbrl.policy_nets import PolicySpec
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.nets.policy import PolicySpec
+from pbrl.nets.reward import RewardEnsemble
 
 from conftest import free_port
 
@@ -117,7 +117,7 @@ def test_learner_process_relabels_its_buffer_when_a_version_arrives(procs, route
 def test_reward_models_are_adopted_by_incarnation_and_env(run_id):
     """From one reward-service incarnation only newer versions; a new incarnation's versions as
     they come (an absurd version cannot shut out the real service); never another env's model."""
-    from pbrl.validate import EnvSpec
+    from pbrl.bus.validate import EnvSpec
 
     port = free_port()
     listen = BusConfig(mode="peer", connect=[], listen=[f"tcp/127.0.0.1:{port}"])

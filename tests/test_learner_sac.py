@@ -16,7 +16,7 @@ from torchrl.modules import TanhNormal
 from learner.config import LearnerConfig, SACConfig
 from learner.sac import SAC
 from pbrl.config import ConfigError
-from pbrl.policy_nets import PolicySpec
+from pbrl.nets.policy import PolicySpec
 
 SPEC = PolicySpec("sac", obs_dim=5, act_dim=3, hidden=[32, 32], action_low=[-1.0, -2.0, 0.0],
                   action_high=[1.0, 2.0, 0.5])

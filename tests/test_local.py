@@ -12,9 +12,9 @@ import pytest
 import yaml
 
 from conftest import TINY, accepted_labels, child_pid, random_return, tensorboard_scalars, wait_for
-from pbrl import schema as S
-from pbrl.logfile import LogReader
-from pbrl.policy_nets import from_message
+from pbrl.bus import schema as S
+from pbrl.log.reader import LogReader
+from pbrl.nets.policy import from_message
 
 
 def local(procs, tmp_path, run, *args):
@@ -120,7 +120,7 @@ def test_killed_roles_are_restarted_and_the_log_keeps_every_acked_label(procs, t
     """SIGKILL of the actor, the reward service and then the recorder mid-run: each is restarted,
     and the finished log (all its segments) holds every label whose ack the labeler received (its
     own record, not the log) and every message the killed recorder had written."""
-    from pbrl.logfile import recover
+    from pbrl.log.reader import recover
 
     run = "kills"
     run_dir = tmp_path / "runs" / run

@@ -15,8 +15,8 @@ import pytest
 import yaml
 
 from conftest import TINY, wait_for
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
 
 OTHER_UID = 65534   # nobody

@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from pbrl import schema as S
-from pbrl.logfile import LogError, LogReader, next_segment, recover_segments, segments
-from pbrl.recorder import LogWriter
+from pbrl.bus import schema as S
+from pbrl.log.reader import LogError, LogReader, next_segment, recover_segments, segments
+from pbrl.log.recorder import LogWriter
 
 RUN = "seg-run"
 

@@ -15,7 +15,7 @@ import pytest
 
 from conftest import (REPO, TINY, accepted_labels, child_pid, free_port, tensorboard_scalars, wait_for,
                       wait_for_port)
-from pbrl.logfile import LogReader
+from pbrl.log.reader import LogReader
 
 
 def pbrl(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -92,8 +92,8 @@ def test_offline_refit_reaches_the_online_models_accuracy(logged_run):
 
 
 def test_offline_test_pairs_share_no_step_with_any_query(logged_run):
-    from pbrl import schema as S
-    from reward_service.offline import refit, service_config
+    from pbrl.bus import schema as S
+    from offline.reward import refit, service_config
 
     result = refit(str(logged_run), service_config(str(logged_run), {"epochs": 1}))  # the fit is not checked
     test, (i, j) = result.test_set, result.pairs
@@ -145,8 +145,8 @@ def test_relabeling_with_a_mistake_teacher_changes_about_epsilon_of_the_labels(l
 def test_offline_refit_and_policy_training_run_on_cpu_and_auto(logged_run, device):
     import torch
 
-    from learner.offline import OfflinePolicyConfig, train
-    from reward_service.offline import refit, service_config
+    from offline.policy import OfflinePolicyConfig, train
+    from offline.reward import refit, service_config
 
     if device == "auto" and torch.cuda.is_available():
         pytest.skip("auto is CUDA on this machine")
@@ -255,7 +255,7 @@ def test_offline_label_then_compare_prints_a_row_per_method(logged_run, tmp_path
     import json
     import shutil
 
-    from reward_service.offline import read_labels
+    from offline.reward import read_labels
 
     run = tmp_path / "run"
     shutil.copytree(logged_run.parent, run)          # the session's run stays as it is

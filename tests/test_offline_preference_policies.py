@@ -12,8 +12,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from learner import offline
-from learner.offline import OfflinePolicyConfig
+from offline import policy as offline
+from offline.policy import OfflinePolicyConfig
 
 
 @pytest.fixture
@@ -51,7 +51,7 @@ def test_cpl_loss_is_the_biased_contrastive_probability_of_the_labels():
 
 def _ipl_loss_module(cfg: OfflinePolicyConfig):
     from pbrl import envs
-    from pbrl.policy_nets import build_policy, spec_for_env
+    from pbrl.nets.policy import build_policy, spec_for_env
 
     spec = spec_for_env(envs.make("Pendulum-v1"), "sac", cfg.hidden)
     policy = build_policy(spec)
@@ -124,8 +124,8 @@ def test_ipl_update_losses_cover_labeled_segments_and_logged_transitions():
 
 
 def test_logged_pairs_are_the_accepted_labels_with_the_refits_held_out_split(logged_run):
-    from pbrl.schema import label_value
-    from reward_service.offline import read_labels, service_config
+    from pbrl.bus.schema import label_value
+    from offline.reward import read_labels, service_config
     from reward_service.training import is_heldout
 
     pairs = offline.logged_pairs(str(logged_run))
@@ -137,7 +137,7 @@ def test_logged_pairs_are_the_accepted_labels_with_the_refits_held_out_split(log
     assert pairs.heldout.tolist() == [is_heldout(qid, fraction) for qid in answered]
     assert 0 < int(pairs.heldout.sum()) < len(pairs)
     first = logged.queries[answered[0]]
-    from pbrl.schema import unpack
+    from pbrl.bus.schema import unpack
     assert np.array_equal(pairs.obs[0, 1].numpy(), unpack(first.right.obs).reshape(pairs.obs.shape[2], -1))
     assert pairs.y[0].item() == label_value(logged.choices[answered[0]])
     # a tail the pool padded (its final step repeated) is not counted as real steps
@@ -183,8 +183,8 @@ def mixed_data_set(tmp_path_factory) -> Path:
     from minari.data_collector import EpisodeBuffer
 
     from labeler.config import LabelerConfig
-    from labeler.offline import label_log
-    from pbrl.import_minari import import_minari
+    from offline.label import label_log
+    from offline.import_minari import import_minari
 
     rng = np.random.default_rng(0)
     env = gym.make("Pendulum-v1")

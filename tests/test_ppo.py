@@ -19,10 +19,10 @@ from learner.config import LearnerConfig, PPOConfig
 from learner.ppo import PPO, discounted_returns
 from learner.rewards import RewardModelSource, relabel_stale
 from learner.transitions import chunk_to_transitions
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.policy_nets import RunningMeanStd, act, build_policy, from_message, obs_normaliser, to_message
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.nets.policy import RunningMeanStd, act, build_policy, from_message, obs_normaliser, to_message
+from pbrl.nets.reward import RewardEnsemble
 
 CHUNK = 64
 

@@ -1,4 +1,4 @@
-"""The Preference Transformer reward model (pbrl.preference_transformer): a non-Markovian preference
+"""The Preference Transformer reward model (pbrl.nets.preference_transformer): a non-Markovian preference
 it learns and the MLP ensemble cannot, snapshots, relabeling by episode windows, the config key,
 and the offline refit from a run's log."""
 
@@ -18,10 +18,10 @@ from conftest import REPO
 from learner.rewards import add_episode_keys, label_with
 from learner.transitions import chunk_to_transitions
 from pbrl.config import ConfigError
-from pbrl.logfile import LogReader
-from pbrl.preference_transformer import SPEC_KIND, PreferenceTransformerEnsemble, episode_windows
-from pbrl.reward_nets import RewardEnsemble, model_from_snapshot
-from pbrl.schema import RewardModelSnapshot, decode, encode, unpack
+from pbrl.log.reader import LogReader
+from pbrl.nets.preference_transformer import SPEC_KIND, PreferenceTransformerEnsemble, episode_windows
+from pbrl.nets.reward import RewardEnsemble, model_from_snapshot
+from pbrl.bus.schema import RewardModelSnapshot, decode, encode, unpack
 from reward_service.config import RewardServiceConfig
 from reward_service.service import check_online
 from reward_service.training import PairData, build_reward_model, fit

@@ -12,11 +12,11 @@ import time
 import numpy as np
 import pytest
 
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
-from pbrl.logfile import LogError, LogReader
-from pbrl.recorder import UNDECODABLE_SUFFIX
+from pbrl.log.reader import LogError, LogReader
+from pbrl.log.recorder import UNDECODABLE_SUFFIX
 
 from messages import examples
 
@@ -67,7 +67,7 @@ def test_records_10000_messages_from_3_processes_with_zero_loss(procs, router, r
     with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
         stats = bus.subscribe(bus.topics.metrics("recorder"), S.Metrics)
         wait_member(bus, "recorder")
-        pubs = [procs.start("-m", "pbrl.loadgen", "--run", run_id, "--id", pid, "--count", str(n),
+        pubs = [procs.start("-m", "pbrl.bus.loadgen", "--run", run_id, "--id", pid, "--count", str(n),
                             "--steps", "20", "--connect", router, name=pid)
                 for pid, n in counts.items()]
         for p in pubs:
@@ -108,7 +108,7 @@ def test_sigkill_then_recover_keeps_everything_but_the_open_chunk(procs, router,
     with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
         stats = bus.subscribe(bus.topics.metrics("recorder"), S.Metrics)
         wait_member(bus, "recorder")
-        pubs = [procs.start("-m", "pbrl.loadgen", "--run", run_id, "--id", f"pub-{i}", "--count",
+        pubs = [procs.start("-m", "pbrl.bus.loadgen", "--run", run_id, "--id", f"pub-{i}", "--count",
                             "100000", "--steps", "20", "--rate", "300", "--connect", router,
                             name=f"pub-{i}") for i in range(2)]
         last = wait_stats(stats, lambda v: v.get("durable", 0) >= 600, 60, recorder, procs)
@@ -202,7 +202,7 @@ def logged_keys(path) -> set[tuple[str, int]]:
 @pytest.mark.timeout(180)
 def test_restarted_recorder_continues_in_a_new_segment_and_fetches_what_it_missed(
         procs, router, run_id, tmp_path):
-    from pbrl.logfile import recover
+    from pbrl.log.reader import recover
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
@@ -215,7 +215,7 @@ def test_restarted_recorder_continues_in_a_new_segment_and_fetches_what_it_misse
     with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
         stats = bus.subscribe(bus.topics.metrics("recorder"), S.Metrics)
         wait_member(bus, "recorder")
-        pubs = [procs.start("-m", "pbrl.loadgen", "--run", run_id, "--id", f"pub-{i}", "--count",
+        pubs = [procs.start("-m", "pbrl.bus.loadgen", "--run", run_id, "--id", f"pub-{i}", "--count",
                             str(count), "--steps", "20", "--rate", "10", "--connect", router,
                             name=f"pub-{i}") for i in range(2)]
         wait_stats(stats, lambda v: v.get("durable", 0) >= 100, 60, recorder, procs)
@@ -259,7 +259,7 @@ def test_full_disk_finishes_the_log_reports_and_stops_the_run(procs, router, run
         with Bus(BusConfig(connect=[router]), run_id, role="tester", process_id="tester") as bus:
             status = bus.subscribe(bus.topics.status("recorder", "recorder"), S.ProcessStatus)
             wait_member(bus, "recorder")
-            pub = procs.start("-m", "pbrl.loadgen", "--run", run_id, "--id", "pub-0", "--count",
+            pub = procs.start("-m", "pbrl.bus.loadgen", "--run", run_id, "--id", "pub-0", "--count",
                               "3000", "--steps", "20", "--connect", router, name="pub-0")
             assert procs.wait(recorder, 60) == EXIT_STOP_RUN, procs.output(recorder)
             failed = None

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from pbrl import schema as S
+from pbrl.bus import schema as S
 from pbrl.config import ConfigError, from_dict
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.nets.reward import RewardEnsemble
 from reward_service import acquisition as A
 from reward_service.config import RewardServiceConfig
 from reward_service.pool import SegmentPool
@@ -499,9 +499,9 @@ def test_a_repeated_pair_that_left_the_pool_is_replaced_and_counted_afresh():
 
 
 def test_the_reward_service_reports_how_often_its_queries_asked_the_repeated_pair(tmp_path, run_id):
-    from pbrl.bus import Bus
+    from pbrl.bus.session import Bus
     from pbrl.config import BusConfig
-    from pbrl.ports import free_port
+    from pbrl.bus.ports import free_port
     from reward_service.service import RewardService
     from reward_service.store import StateStore
 

@@ -15,12 +15,12 @@ import pytest
 import torch
 
 from pbrl import devices
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig, ConfigError, from_dict
-from pbrl.loadgen import make_chunk
-from pbrl.ports import free_port
-from pbrl.reward_nets import LEAKY_SLOPE, RewardEnsemble
+from pbrl.bus.loadgen import make_chunk
+from pbrl.bus.ports import free_port
+from pbrl.nets.reward import LEAKY_SLOPE, RewardEnsemble
 from reward_service.config import RewardServiceConfig
 from reward_service.service import RewardService
 from reward_service.store import StateStore

@@ -15,9 +15,9 @@ import torch
 
 from labeler.config import LabelerConfig
 from labeler.teachers import choose, key_rng
-from pbrl import schema as S
+from pbrl.bus import schema as S
 from pbrl.config import ConfigError
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.nets.reward import RewardEnsemble
 from reward_service.config import RewardServiceConfig
 from reward_service.pool import SegmentPool
 from reward_service.training import (
@@ -359,7 +359,7 @@ def test_method_settings_are_checked_by_name():
 def test_the_pool_hands_out_a_bounded_sample_of_distinct_segments():
     pool = SegmentPool(segment_length=4, capacity=50)
     rng = np.random.default_rng(0)
-    from pbrl.loadgen import make_chunk
+    from pbrl.bus.loadgen import make_chunk
 
     for episode in range(5):
         pool.add_chunk(make_chunk(40, rng, obs_dim=3, act_dim=1, episode=episode, first_step=0), "a")

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pbrl import schema as S
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.bus import schema as S
+from pbrl.nets.reward import RewardEnsemble
 
 torch.set_num_threads(1)
 

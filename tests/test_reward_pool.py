@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pbrl import schema as S
+from pbrl.bus import schema as S
 from reward_service.pool import PoolError, SegmentPool
 
 
@@ -306,9 +306,9 @@ def test_an_episode_reset_without_a_seed_gives_no_prefix_and_is_counted():
 
 
 def test_queries_carry_the_re_simulation_data_and_the_journal_keeps_it(tmp_path, run_id):
-    from pbrl.bus import Bus
+    from pbrl.bus.session import Bus
     from pbrl.config import BusConfig
-    from pbrl.ports import free_port
+    from pbrl.bus.ports import free_port
     from reward_service.config import RewardServiceConfig
     from reward_service.queries import QueryBook
     from reward_service.service import RewardService

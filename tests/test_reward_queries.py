@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from pbrl import schema as S
+from pbrl.bus import schema as S
 from pbrl.config import ConfigError
 from reward_service.config import RewardServiceConfig
 from reward_service.queries import Answer, LabelBudget, QueryBook
@@ -367,8 +367,8 @@ class FakeBus:
 
     def __init__(self):
         from pbrl.config import BusConfig
-        from pbrl.topics import Topics
-        from pbrl.validate import Refusals
+        from pbrl.bus.topics import Topics
+        from pbrl.bus.validate import Refusals
 
         self.topics, self.process_id, self.cfg = Topics("run-1"), "reward-service", BusConfig()
         self.refusals = Refusals()
@@ -453,7 +453,7 @@ def test_a_labeler_at_its_lease_cap_gets_nothing(service):
 
 
 def test_the_service_refuses_a_label_from_another_process_and_acks_why(service):
-    from pbrl.bus import Received
+    from pbrl.bus.session import Received
 
     svc, bus = service
     q = pull(svc, bus, "lab.alice").replies[0]

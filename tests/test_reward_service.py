@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
-from pbrl.loadgen import make_chunk
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.bus.loadgen import make_chunk
+from pbrl.nets.reward import RewardEnsemble
 
 torch.set_num_threads(1)
 

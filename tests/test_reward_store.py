@@ -17,7 +17,7 @@ import zlib
 import numpy as np
 import pytest
 
-from pbrl import schema as S
+from pbrl.bus import schema as S
 from reward_service.queries import QueryBook
 from reward_service.store import LABEL, LEASE, MAGIC, QUERY, JournalDamaged, StateStore, repair_journal
 from conftest import REPO

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pbrl.config import ConfigError
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.nets.reward import RewardEnsemble
 from reward_service import training
 from reward_service.config import RewardServiceConfig
 from reward_service.training import (

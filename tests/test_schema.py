@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from pbrl import schema as S
-from pbrl.topics import Topics, schema_for
+from pbrl.bus import schema as S
+from pbrl.bus.topics import Topics, schema_for
 
 from messages import examples
 
@@ -148,8 +148,8 @@ def test_topics_are_defined_once():
 def test_generated_code_matches_proto(tmp_path):
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1] / "pbrl" / "proto"
+    root = Path(__file__).resolve().parents[1] / "pbrl" / "bus" / "proto"
     subprocess.run([sys.executable, "-m", "grpc_tools.protoc", f"-I{root}", f"--python_out={tmp_path}",
                     str(root / "pbrl.proto")], check=True)
     assert (tmp_path / "pbrl_pb2.py").read_text() == (root / "pbrl_pb2.py").read_text(), (
-        "pbrl/proto/pbrl_pb2.py is stale: regenerate it (command at the top of pbrl.proto)")
+        "pbrl/bus/proto/pbrl_pb2.py is stale: regenerate it (command at the top of pbrl.proto)")

@@ -17,7 +17,7 @@ import yaml
 
 from conftest import free_port, wait_for_port
 from deploy.supervisor import LOG_TAIL_LINES, Child, Supervisor
-from pbrl.bus import Bus
+from pbrl.bus.session import Bus
 from pbrl.config import BusConfig
 from pbrl.process import EXIT_STOP_RUN
 

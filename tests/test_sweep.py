@@ -19,11 +19,11 @@ import yaml
 from conftest import child_pid, free_port, wait_for
 from deploy import sweep as SW
 from deploy.launch import SSH
-from pbrl import schema as S
+from pbrl.bus import schema as S
 from pbrl import stats
 from pbrl.config import ConfigError
-from pbrl.logfile import LogReader
-from pbrl.recorder import LogWriter
+from pbrl.log.reader import LogReader
+from pbrl.log.recorder import LogWriter
 
 # a Pendulum-v1 run on the true reward (no reward service, no labeler) of a few seconds' training
 FAST_BASE = {

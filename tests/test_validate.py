@@ -1,4 +1,4 @@
-"""The checks of pbrl/validate.py refuse every bad case of tests/fuzz_cases.py and let good
+"""The checks of pbrl/bus/validate.py refuse every bad case of tests/fuzz_cases.py and let good
 messages through; a guarded handler counts what goes wrong and lets the caller go on."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ import pytest
 import torch
 
 import fuzz_cases as F
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.policy_nets import build_policy, from_message, spec_for_env, to_message
-from pbrl.reward_nets import RewardEnsemble
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.nets.policy import build_policy, from_message, spec_for_env, to_message
+from pbrl.nets.reward import RewardEnsemble
 
 PENDULUM = V.EnvSpec("Pendulum-v1", (3,), (1,), False, 0, (-2.0,), (2.0,))
 

@@ -14,10 +14,10 @@ import threading
 
 import numpy as np
 
-from pbrl import schema as S
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus, BusClosed
 from pbrl.config import add_bus_arguments, bus_config_from_args
-from pbrl.topics import schema_for
+from pbrl.bus.topics import schema_for
 
 
 def main() -> int:

@@ -39,11 +39,11 @@ from urllib.parse import parse_qsl
 
 import numpy as np
 
-from pbrl import schema as S
-from pbrl import validate as V
-from pbrl.bus import Bus, BusClosed
+from pbrl.bus import schema as S
+from pbrl.bus import validate as V
+from pbrl.bus.session import Bus, BusClosed
 from pbrl.config import add_bus_arguments, bus_config_from_args
-from pbrl.topics import check_name
+from pbrl.bus.topics import check_name
 from reward_service.queries import QueryBook
 from reward_service.store import StateStore
 

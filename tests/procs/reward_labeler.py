@@ -10,8 +10,8 @@ import json
 import sys
 import time
 
-from pbrl import schema as S
-from pbrl.bus import Bus
+from pbrl.bus import schema as S
+from pbrl.bus.session import Bus
 from pbrl.config import add_bus_arguments, bus_config_from_args
 
 

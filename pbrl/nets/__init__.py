@@ -1,0 +1,1 @@
+"""The networks several roles share: the policy, the reward models, PEBBLE's state-entropy reward."""

@@ -1,0 +1,1 @@
+"""Who may do what: the run CA and per-role certificates, and the router's access-control table."""
