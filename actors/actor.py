@@ -23,6 +23,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from actors.config import ActorConfig
 from pbrl import envs
+from pbrl.algorithms import POLICY_LEARNERS
 from pbrl.bus import schema as S
 from pbrl.bus import validate as V
 from pbrl.bus.session import CACHE_CHUNKS, Bus
@@ -251,7 +252,7 @@ class Actor:
             S.pack(np.asarray(r["qpos"], np.float64), chunk.qpos)
             S.pack(np.asarray(r["qvel"], np.float64), chunk.qvel)
             S.pack(np.asarray(r["sim_time"], np.float64), chunk.sim_time)
-        if self.spec is not None and self.spec.algo == "ppo":
+        if self.spec is not None and POLICY_LEARNERS[self.spec.algo].log_probs:
             S.pack(np.asarray(r["log_prob"], np.float32), chunk.log_prob)
         self._chunks.put(chunk)
         track.clear()

@@ -21,6 +21,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import Cluster, machine  # noqa: E402
+from pbrl.algorithms import POLICY_LEARNERS  # noqa: E402
 
 EVAL = re.compile(r"at (\d+) env steps: eval return (-?[\d.]+)")  # the evaluator's log lines
 
@@ -35,7 +36,7 @@ def run(algo: str, env: str, steps: int, eval_every: int, actors: int, extra: li
         learner = cluster.start("learner", "learner", "--run", run_id, "--algo", algo, "--env", env,
                                 "--total-env-steps", str(steps), *schedule, *extra)
         for i in range(actors):
-            seed_steps = ["--seed-steps", str(5000 // actors)] if algo == "sac" else []
+            seed_steps = ["--seed-steps", str(5000 // actors)] if POLICY_LEARNERS[algo].seed_steps else []
             cluster.start(f"actor-{i}", "actor", "--run", run_id, "--id", f"actor-{i}", "--env", env,
                           "--seed", str(i), *seed_steps)
         learner.wait()

@@ -32,6 +32,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import machine  # noqa: E402
+from pbrl.bus import topics as T  # noqa: E402
 from pbrl.log.reader import LogReader  # noqa: E402
 
 METHODS = ["sac", "zero-label", "prefppo", "pebble-nopretrain", "pebble", "rune", "qpa", "surf", "rime"]
@@ -45,7 +46,7 @@ def curve(log_path: str) -> list[dict]:
     points: dict[int, dict] = {}
     labels = 0
     with LogReader(log_path) as log:
-        for m in log.messages(["metrics/evaluator", "metrics/learner", "metrics/reward-service"]):
+        for m in log.messages([T.metrics_key(role) for role in ("evaluator", "learner", "reward-service")]):
             values = m.msg.values
             if m.msg.role == "reward-service":
                 labels = int(values.get("labels", labels))

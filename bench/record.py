@@ -25,6 +25,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import free_port, machine, report  # noqa: E402
+from pbrl.bus import topics as T  # noqa: E402
 from pbrl.log.reader import LogReader  # noqa: E402
 
 
@@ -71,7 +72,7 @@ def main() -> None:
     first = last = None
     nbytes = 0
     with LogReader(out) as log:
-        for m in log.messages(topics="traj/*"):
+        for m in log.messages(topics=T.TRAJ_ALL):
             seqs[m.msg.header.source_id].append(m.msg.header.seq)
             nbytes += len(m.data)
             first = m.log_time_ns if first is None else first

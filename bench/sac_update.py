@@ -241,7 +241,7 @@ def learner_process_rate(seconds: float, threads: int, compile_: bool, logs: str
             "--set", f"torch_threads={threads}", "--set", "sac.learning_starts=2000",
             "--set", f"sac.compile={str(compile_).lower()}"]
     with Cluster(logs) as cluster, Bus(BusConfig(connect=[cluster.endpoint]), run, "bench", "bench") as bus:
-        metrics = bus.subscribe(bus.topics.key("metrics/learner"), S.Metrics, capacity=1024)
+        metrics = bus.subscribe(bus.topics.metrics("learner"), S.Metrics, capacity=1024)
         cluster.start("learner", *args)
         for i in range(2):
             cluster.start(f"actor-{i}", "actor", "--run", run, "--id", f"actor-{i}", "--env",

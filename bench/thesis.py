@@ -46,9 +46,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:1] = [REPO]  # the repository root, not bench/ (see bench/_common.py)
 
 from bench._common import machine  # noqa: E402
-from deploy.sweep import read_plan, read_run, run_finished  # noqa: E402
+from deploy.sweep.runner import read_plan  # noqa: E402
 from pbrl.bus import schema as S  # noqa: E402
+from pbrl.bus import topics as T  # noqa: E402
 from pbrl import stats  # noqa: E402
+from pbrl.log.curves import read_run, run_finished  # noqa: E402
 from pbrl.log.reader import LogReader  # noqa: E402
 
 CONTROL = "zero-label"   # the sweeps' setting with an untrained reward model and no labels
@@ -107,7 +109,7 @@ def cartpole(out: Path, threshold: float) -> None:
 
 def informative_labels(run_dir: Path) -> int:
     with LogReader(run_dir) as log:
-        return sum(1 for m in log.messages(["labels/*"])
+        return sum(1 for m in log.messages([T.LABELS_ALL])
                    if m.msg is not None and m.msg.choice in (S.Choice.LEFT, S.Choice.RIGHT))
 
 
@@ -145,7 +147,7 @@ def repeat_pair_counts(run_dir: Path) -> dict[str, float]:
     """The reward service's last repeat_pair/* metrics: how often it asked the duplicated pair."""
     last: dict[str, float] = {}
     with LogReader(run_dir) as log:
-        for m in log.messages(["metrics/reward-service"]):
+        for m in log.messages([T.metrics_key("reward-service")]):
             if m.msg is not None and "repeat_pair/asked" in m.msg.values:
                 last = {k: v for k, v in m.msg.values.items() if k.startswith("repeat_pair/")}
     return last

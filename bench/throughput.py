@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 
 from bench._common import Cluster, cpu_seconds, machine, pin  # noqa: E402
 from pbrl.bus import schema as S  # noqa: E402
+from pbrl.bus import topics as T  # noqa: E402
 from pbrl.bus.session import Bus  # noqa: E402
 from pbrl.config import BusConfig  # noqa: E402
 
@@ -173,7 +174,7 @@ class Observer:
     learner metrics message it snapshots the CPU seconds of the processes in ``pids``."""
 
     def __init__(self, bus: Bus, traj: bool = False):
-        self.metrics = bus.subscribe(bus.topics.key("metrics/*"), S.Metrics, capacity=4096)
+        self.metrics = bus.subscribe(bus.topics.key(T.METRICS_ALL), S.Metrics, capacity=4096)
         self.samples: dict[str, list[tuple[float, int, dict]]] = {}  # id -> (monotonic, stamp_ns, values)
         self.snapshots: list[tuple[float, int, float, dict[str, float]]] = []  # learner metrics + CPU
         self.pids: dict[str, int] = {"bench": os.getpid()}

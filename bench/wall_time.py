@@ -76,11 +76,12 @@ def cleanrl_run(env_id: str, steps: int, seed: int = 0) -> tuple[float, float]:
 def training_span_s(run_dir: str) -> float:
     """Seconds from the first logged chunk to the learner's final policy: the run without its
     start-up and shutdown."""
+    from pbrl.bus import topics as T
     from pbrl.log.reader import LogReader
 
     first = last = None
     with LogReader(os.path.join(run_dir, "log.mcap")) as log:
-        for m in log.messages(["traj/*", "policy/weights"]):
+        for m in log.messages([T.TRAJ_ALL, T.POLICY_WEIGHTS]):
             if first is None and "/traj/" in m.topic:
                 first = m.log_time_ns
             if m.topic.endswith("/policy/weights") and m.msg.final:

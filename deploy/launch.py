@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from deploy.roles import ROLES
+from deploy.run_rules import log_file
 from deploy.status import run_supervised
 from deploy.supervisor import Child, Supervision, Supervisor, on_host
 from pbrl.security import certs as C
@@ -151,7 +152,7 @@ def _child(cluster: ClusterConfig, host_name: str, host: HostEntry, prefix: list
         argv = [command, "--run", cluster.run, "--connect", cluster.connect, *secure]
         if entry.role == "recorder":
             if "--out" not in args:
-                argv += ["--out", f"runs/{cluster.run}/log.mcap"]
+                argv += ["--out", str(log_file(Path("runs") / cluster.run))]
             if cluster.config:
                 argv += ["--run-config", cluster.config]
         else:

@@ -40,12 +40,15 @@ from pathlib import Path
 import yaml
 
 from deploy.launch import ClusterConfig, children, issue_certs, supervise_cluster
-from deploy.methods import METHODS
+from deploy.methods import METHODS, algo_of, methods_training
 from deploy.roles import config_sections
+from deploy.run_rules import (actor_seed, config_file, learns_reward, log_file, policy_file,
+                              reward_service_state_dir, runs_evaluator)
 from deploy.supervisor import Supervision
 from labeler.config import TEACHERS, page_notice
 from learner.config import REWARDS
 from pbrl import envs
+from pbrl.algorithms import POLICY_LEARNERS, discrete_learners
 from pbrl.bus.session import Bus
 from pbrl.config import ENV_SPEC, BusConfig, ConfigError, from_dict, load_yaml, merge, parse_overrides
 from pbrl.bus.ports import free_port, wait_for_port, wait_for_socket
@@ -60,7 +63,7 @@ class LocalConfig(Supervision):
     runs_dir: str = "runs"
     env: str = field(default="Pendulum-v1", metadata=ENV_SPEC)   # an env spec (pbrl.envs)
     method: str = "pebble"          # a preset of deploy/methods.py: pebble, rune, qpa, prefppo, sac, ...
-    algo: str = ""                  # sac or ppo; "": the method's
+    algo: str = ""                  # a learner of pbrl.algorithms (sac, ppo); "": the method's
     reward: str = ""                # model: learn the reward from preferences; env: true reward;
                                     # untrained: the zero-label control; "": the method's
     steps: int = 10_000             # env steps the learner trains on
@@ -87,8 +90,8 @@ class LocalConfig(Supervision):
         preset = METHODS[self.method](self.steps, 0)["learner"]
         self.algo = self.algo or preset["algo"]
         self.reward = self.reward or preset["reward"]
-        if self.algo not in ("sac", "ppo"):
-            raise ConfigError(f"local.algo {self.algo!r} must be sac or ppo")
+        if self.algo not in POLICY_LEARNERS:
+            raise ConfigError(f"local.algo {self.algo!r} must be {' or '.join(POLICY_LEARNERS)}")
         if self.reward not in REWARDS:
             raise ConfigError(f"local.reward {self.reward!r} must be {', '.join(REWARDS)}")
         for name in ("steps", "actors", "envs_per_actor", "rounds"):
@@ -118,7 +121,7 @@ def profile(cfg: LocalConfig, run_dir: Path) -> dict:
     return merge({
         "learner": {"algo": cfg.algo, "env": cfg.env, "seed": cfg.seed, "reward": cfg.reward,
                     "total_env_steps": cfg.steps, "eval_every_steps": max(1000, cfg.steps // 5),
-                    "eval_episodes": 3, "save_weights": str(run_dir / "policy_final.pb"),
+                    "eval_episodes": 3, "save_weights": str(policy_file(run_dir)),
                     "sac": {"learning_starts": learning_starts}},
         # pad: an episode that ends early (Hopper falling) still makes a segment, its last step
         # repeated, so the teacher can prefer staying up
@@ -127,7 +130,7 @@ def profile(cfg: LocalConfig, run_dir: Path) -> dict:
                            "short_tail": "pad",
                            "round_every_steps": round_every, "schedule_steps": cfg.steps},
         "actor": {"env": cfg.env, "num_envs": cfg.envs_per_actor,
-                  "seed_steps": learning_starts // cfg.actors if cfg.algo == "sac" else 0},
+                  "seed_steps": learning_starts // cfg.actors if POLICY_LEARNERS[cfg.algo].seed_steps else 0},
         "labeler": {"seed": cfg.seed},
     }, {name: {k: v for k, v in section.items() if k not in ("algo", "reward")}
         for name, section in preset.items()})
@@ -153,11 +156,13 @@ def resolve(file_values: dict, overrides: dict, flags: dict) -> tuple[LocalConfi
         values = merge(merge(base.get(name, {}), file_values.get(name) or {}), overrides.get(name) or {})
         sections[name] = asdict(from_dict(cls, values, name))
     learner = sections["learner"]
-    if learner["reward"] == "model" and not local.budget:
+    if learns_reward(sections) and not local.budget:
         raise ConfigError("a run on the learned reward needs labels: set --budget above 0, or --reward env")
-    if learner["algo"] == "sac" and _discrete_actions(learner["env"]):
-        raise ConfigError(f"SAC needs continuous actions; {learner['env']} has discrete ones: use "
-                          "--method prefppo (PPO), or --algo ppo")
+    if not POLICY_LEARNERS[learner["algo"]].discrete_actions and _discrete_actions(learner["env"]):
+        takers = discrete_learners()
+        methods = ", ".join(f"{m} ({algo_of(m).upper()})" for m in methods_training(takers))
+        raise ConfigError(f"{learner['algo'].upper()} needs continuous actions; {learner['env']} has discrete "
+                          f"ones: use --method {methods}, or --algo {' or '.join(takers)}")
     for section in ("actor", "reward_service"):
         if sections[section]["env"] not in (learner["env"], ""):
             raise ConfigError(f"learner.env {learner['env']!r} and {section}.env "
@@ -179,14 +184,14 @@ def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,
             role_args: dict[str, list[str]], certs: str = "") -> ClusterConfig:
     """The run as a one-host cluster description; ``role_args`` adds arguments to a role's
     command; ``certs``: the run's certificates folder (local.secure)."""
-    learned = sections["learner"]["reward"] == "model"
+    learned = learns_reward(sections)
     roles = [{"role": "router", "args": ["--listen", endpoint]},
-             {"role": "recorder", "args": ["--out", str(run_dir / "log.mcap")]}]
+             {"role": "recorder", "args": ["--out", str(log_file(run_dir))]}]
     if learned:
         roles.append({"role": "reward-service",
-                      "args": ["--state-dir", str(run_dir / "state" / "reward-service")]})
+                      "args": ["--state-dir", str(reward_service_state_dir(run_dir))]})
     roles.append({"role": "learner"})
-    if not sections["learner"]["evaluate_in_loop"]:
+    if runs_evaluator(sections):
         roles.append({"role": "evaluator"})
     if learned:
         seen: dict[str, int] = {}
@@ -196,13 +201,13 @@ def cluster(local: LocalConfig, sections: dict, run_dir: Path, endpoint: str,
             roles.append({"role": "labeler", "id": name, "args": [
                 "--teacher", teacher, "--acks-file", str(run_dir / "labels" / f"{name}.acks.jsonl")]})
     for i in range(local.actors):
-        seed = sections["actor"]["seed"] * 1000 + local.seed * 100 + i
+        seed = actor_seed(sections["actor"]["seed"], local.seed, i)
         roles.append({"role": "actor", "id": f"actor-{i}", "args": ["--seed", str(seed)]})
     for entry in roles:
         entry["args"] = [*entry.get("args", []), *role_args.get(entry["role"], [])]
     supervision = {f.name: getattr(local, f.name) for f in fields(Supervision)}
     # private by the run folder's mode (a unix socket), or by certificates (local.secure)
-    return ClusterConfig(run=local.run, connect=endpoint, config=str(run_dir / "config.yaml"),
+    return ClusterConfig(run=local.run, connect=endpoint, config=str(config_file(run_dir)),
                          hosts={"local": {"roles": roles}}, insecure=not certs,
                          certs=certs or ClusterConfig.certs, **supervision)
 
@@ -224,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "{\"max_episode_steps\": 200}}'; repeatable")
     p.add_argument("--method", choices=sorted(METHODS),
                    help="method preset (default pebble; deploy/methods.py says what each sets)")
-    p.add_argument("--algo", choices=("sac", "ppo"), help="default: the method's")
+    p.add_argument("--algo", choices=tuple(POLICY_LEARNERS), help="default: the method's")
     p.add_argument("--reward", choices=REWARDS,
                    help="model: learned from preferences; env: the env's reward; untrained: the "
                         "zero-label control (default: the method's)")
@@ -274,9 +279,9 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
     """Start, supervise and stop a resolved local run; ``role_args``: role -> extra arguments of
     its command (``pbrl resume`` links the recorder and the reward service to the old log)."""
     run_dir = Path(local.runs_dir) / local.run
-    if (run_dir / "log.mcap").exists():
+    if log_file(run_dir).exists():
         raise ConfigError(f"run folder {run_dir} already holds a log: choose another --run "
-                          f"(or continue it with pbrl resume {run_dir / 'log.mcap'})")
+                          f"(or continue it with pbrl resume {log_file(run_dir)})")
     (run_dir / "labels").mkdir(parents=True, exist_ok=True)
     os.chmod(run_dir, 0o700)     # the socket, the config, the logs and the labels are this user's
     certs = str(run_dir / "certs") if local.secure else ""
@@ -300,17 +305,17 @@ def run_local(local: LocalConfig, sections: dict, role_args: dict[str, list[str]
         wait = lambda: wait_for_socket(socket_path, local.start_timeout_s)  # noqa: E731
     resolved = {"mode": "client", "connect": [endpoint], **({"certs": certs} if certs else {}),
                 "local": asdict(local), **sections}
-    (run_dir / "config.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
+    config_file(run_dir).write_text(yaml.safe_dump(resolved, sort_keys=False))
 
     description = cluster(local, sections, run_dir, endpoint, role_args or {}, certs)
-    kids = children(description, str(run_dir / "config.yaml"))
+    kids = children(description, str(config_file(run_dir)))
     if local.secure:
         issue_certs(description, kids, supervisor_id="local")
     learner = sections["learner"]
     print(f"pbrl local: run {local.run} in {run_dir}: {learner['algo']} on {learner['env']}, "
           f"{learner['total_env_steps']:,} env steps, "
           + (f"{local.budget} labels ({', '.join(local.teachers)})"
-             if learner["reward"] == "model" else "true reward"), flush=True)
+             if learns_reward(sections) else "true reward"), flush=True)
     for entry in description.hosts["local"]["roles"]:
         if entry["role"] == "labeler" and entry["args"][entry["args"].index("--teacher") + 1] == "human":
             print(page_notice(sections["labeler"], entry["id"], run_dir / "logs" / f"{entry['id']}.log"),
@@ -362,7 +367,7 @@ def report(local: LocalConfig, run_dir: Path, outcome: str, summary: dict, learn
                            summary.get("eval_random_return"))
         if lines:
             print(f"  for reference, {learner['env']} at {local.steps:,} env steps: " + "; ".join(lines))
-    log_path = run_dir / "log.mcap"
+    log_path = log_file(run_dir)
     try:
         with LogReader(log_path) as log:
             s = log.summary()

@@ -88,3 +88,13 @@ def rime(steps: int, learning_starts: int) -> dict:
 METHODS: dict[str, Callable[[int, int], dict]] = {
     "sac": sac, "pebble": pebble, "pebble-nopretrain": pebble_nopretrain, "rune": rune, "qpa": qpa,
     "prefppo": prefppo, "surf": surf, "rime": rime}
+
+
+def algo_of(method: str) -> str:
+    """The policy learner (pbrl.algorithms' POLICY_LEARNERS) that ``method`` trains."""
+    return METHODS[method](1, 0)["learner"]["algo"]
+
+
+def methods_training(algos: list[str]) -> list[str]:
+    """The presets that train one of ``algos``."""
+    return [name for name in METHODS if algo_of(name) in algos]

@@ -22,6 +22,8 @@ from pathlib import Path
 
 from deploy.local import LocalConfig, run_local
 from deploy.roles import config_sections
+from deploy.run_rules import policy_file
+from pbrl.bus import topics as T
 from pbrl.config import ConfigError, from_dict
 from pbrl.log.reader import LogReader
 
@@ -36,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     with LogReader(args.file) as log:
         summary = log.summary()
-        env_steps = sum(m.msg.obs.shape[0] for m in log.messages(["traj/*"]))
+        env_steps = sum(m.msg.obs.shape[0] for m in log.messages([T.TRAJ_ALL]))
     config = summary.config or {}
     if "local" not in config:
         raise ConfigError(f"{args.file} holds no pbrl local config (pbrl.config metadata): only a run "
@@ -54,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps:
         learner["total_env_steps"] = env_steps + args.steps
         sections["reward_service"]["schedule_steps"] = env_steps + args.steps
-    learner["save_weights"] = str(run_dir / "policy_final.pb")
+    learner["save_weights"] = str(policy_file(run_dir))
     sections["actor"]["seed_steps"] = 0    # the policy has learned already: no random warm-up
     print(f"resuming run {summary.run_id} ({env_steps:,} logged env steps) as {local.run}", flush=True)
     return run_local(local, sections, {"recorder": ["--resumed-from", old_log],

@@ -1,5 +1,6 @@
-"""What each role of a run is, in one place: the supervisor, ``pbrl local`` and ``pbrl launch``
-all read this table.
+"""How each role of a run runs as a process, in one place: the supervisor, ``pbrl local`` and
+``pbrl launch`` all read this table. Its names are exactly pbrl.roles' process roles (whose grants
+the router enforces and whose certificates ``pbrl certs`` issues).
 
 A role's config class is named by its path and imported only when asked for, from the role's
 light ``config`` module (no torch, no gymnasium), so nothing here loads a role.
@@ -9,6 +10,8 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
+
+from pbrl.roles import PROCESS_ROLES
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,9 @@ ROLES = {
     "actor": Role("actor", start_order=5, stop_order=0,
                   section="actor", config_class="actors.config:ActorConfig"),
 }
+if set(ROLES) != set(PROCESS_ROLES):
+    raise ImportError(f"deploy.roles' ROLES {sorted(ROLES)} are not pbrl.roles' process roles "
+                      f"{sorted(PROCESS_ROLES)}")
 # a child whose role is not in ROLES (a test's stand-in process) stops with the consumers
 DEFAULT_STOP_ORDER = 1
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from deploy.status import RunMonitor
+from pbrl.bus import topics as T
 from pbrl.bus.session import Bus
 from pbrl.config import ConfigError, add_bus_arguments, bus_config_from_args
 from pbrl.log.reader import LogReader
@@ -24,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
         monitor = RunMonitor(None, args.out)
         with LogReader(args.file) as log:
             run_id = log.run_id
-            for m in log.messages(["metrics/*"]):
+            for m in log.messages([T.METRICS_ALL]):
                 monitor.feed(m.msg, m.topic)
         monitor.close()
         print(f"wrote {monitor.scalars} scalars of run {run_id} to {args.out}")

@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         bus.status(ProcessStatus.RUNNING, teacher=cfg.teacher)
         try:
             if cfg.teacher == "human":
-                from labeler.web import serve
+                from labeler.web.server import serve
 
                 serve(bus, cfg, labeler_id, stop)
             else:

@@ -1,7 +1,7 @@
 """The learner's hyperparameters: one typed place per algorithm.
 
 YAML section ``learner:`` holds LearnerConfig keys plus one sub-section per algorithm, named as
-``algo`` names it (``sac:``, ``ppo:``):
+``algo`` names it (``sac:``, ``ppo:``; the names are pbrl.algorithms' ``POLICY_LEARNERS``):
 
     learner:
       algo: sac
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, is_dataclass
 
+from pbrl.algorithms import POLICY_LEARNERS
 from pbrl.config import ENV_SPEC, ConfigError, from_dict
 from pbrl import devices, envs
 
@@ -123,13 +124,18 @@ class LearnerConfig:
     def __post_init__(self):
         self.env = envs.key(self.env)
         devices.check(self.device, "learner.device")
-        algorithms = [f.name for f in fields(self) if is_dataclass(getattr(self, f.name))]
-        if self.algo not in algorithms:
-            raise ConfigError(f"learner.algo {self.algo!r} must be {' or '.join(algorithms)}")
+        if self.algo not in POLICY_LEARNERS:
+            raise ConfigError(f"learner.algo {self.algo!r} must be {' or '.join(POLICY_LEARNERS)}")
         if self.reward not in REWARDS:
             raise ConfigError(f"learner.reward {self.reward!r} must be {', '.join(REWARDS)}")
         if self.relabel not in ("buffer", "sample"):
             raise ConfigError(f"learner.relabel {self.relabel!r} must be buffer or sample")
+
+
+_SECTIONS = {f.name for f in fields(LearnerConfig) if is_dataclass(f.default_factory)}
+if _SECTIONS != set(POLICY_LEARNERS):
+    raise ImportError(f"learner.config's algorithm sections {sorted(_SECTIONS)} are not pbrl.algorithms' "
+                      f"POLICY_LEARNERS {sorted(POLICY_LEARNERS)}")
 
 
 @dataclass

@@ -34,7 +34,9 @@ from learner.rewards import RewardModelSource, UntrainedReward, relabel_buffer, 
 from learner.sac import SAC
 from learner.transitions import chunk_to_transitions
 from pbrl import envs
+from pbrl.algorithms import POLICY_LEARNERS
 from pbrl.bus import schema as S
+from pbrl.bus import topics as T
 from pbrl.bus import validate as V
 from pbrl.bus.session import CACHE_MODELS, Bus
 from pbrl.nets.policy import PolicySpec, from_message, state_message, to_message
@@ -45,9 +47,11 @@ log = logging.getLogger(__name__)
 class Algorithm(Protocol):
     """What the learner shell needs of a training algorithm; the algorithm keeps its own rules.
 
-    A new algorithm is one file with a class like this, an entry in ``ALGORITHMS`` and its
-    hyperparameter section (named as the entry) in :class:`learner.config.LearnerConfig`; a new
-    kind of policy network also needs its builder in pbrl/nets/policy.py, which the actors share.
+    A new algorithm is one file with a class like this, its entry in pbrl/algorithms.py's
+    ``POLICY_LEARNERS`` (its policy network, whether it takes discrete actions, seed steps, log-probs),
+    its class in ``ALGORITHMS`` and its hyperparameter section (named as the entry) in
+    :class:`learner.config.LearnerConfig`; a new kind of policy network also needs its builder in
+    pbrl/nets/policy.py's ``NETWORKS``, which the actors share.
     The shell loop: while ``can_take()``, each queued chunk that the algorithm ``accepts`` is
     labeled with the run's reward and ``add``-ed (refused ones count as discarded steps); while
     ``update_due()``, ``update`` runs, and every ``updates_per_version`` updates the policy goes
@@ -90,7 +94,11 @@ class Algorithm(Protocol):
         progress accounting so that ``warmup_updates`` updates are due at once."""
 
 
+# one class per name of pbrl.algorithms' POLICY_LEARNERS
 ALGORITHMS: dict[str, type[Algorithm]] = {"sac": SAC, "ppo": PPO}
+if set(ALGORITHMS) != set(POLICY_LEARNERS):
+    raise ImportError(f"learner.learner's ALGORITHMS {sorted(ALGORITHMS)} are not pbrl.algorithms' "
+                      f"POLICY_LEARNERS {sorted(POLICY_LEARNERS)}")
 
 
 class HostWeights:
@@ -362,7 +370,7 @@ class Learner:
         last = None
         steps = 0
         with LogReader(path) as reader:
-            for m in reader.messages(["policy/weights", "traj/*"]):
+            for m in reader.messages([T.POLICY_WEIGHTS, T.TRAJ_ALL]):
                 if m.topic.endswith("/policy/weights"):
                     last = m.msg
                     continue

@@ -31,6 +31,7 @@ from pbrl.bus import validate as V
 from pbrl.bus.session import Bus
 from pbrl.nets.preference_transformer import PreferenceTransformerEnsemble, episode_key, episode_windows, window_rewards
 from pbrl.nets.reward import RewardEnsemble
+from pbrl.nets.reward_models import RewardModel
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +127,7 @@ def add_episode_keys(td: TensorDict, chunk: S.TrajectoryChunk) -> TensorDict:
     return td
 
 
-def label_with(model: RewardEnsemble | PreferenceTransformerEnsemble, td: TensorDict) -> TensorDict:
+def label_with(model: RewardModel, td: TensorDict) -> TensorDict:
     """Set next.reward of transitions [N] to the model's reward (its normalised ensemble mean) and
     reward_std to the members' std (RUNE's bonus, before its β). A Preference Transformer rewards
     each step on the window of up to max_length steps of its episode that ends at it, found from

@@ -7,8 +7,9 @@ the log (``log.N.mcap``, same run id; the earlier segments' bytes are never touc
 
 * ``queries/issued``: one PreferenceQuery per pair (query id ``<annotator>-<n>``, acquisition
   ``import``), its segments cut from the logged chunks as the reward service's pool cuts them
-  (the same fields, the same defaults for absent physics state, the reset seed and the actions
-  before the segment where the env is re-simulated rather than rendered from qpos);
+  (the same fields and defaults for absent physics state, both read by pbrl.bus.chunks, the reset
+  seed and the actions before the segment where the env is re-simulated rather than rendered from
+  qpos);
 * ``labels/<annotator>``: one Label per pair (labeler id and header source = the annotator,
   teacher ``import``);
 * ``acks/<annotator>``: the LabelAck a service sends for an accepted label.
@@ -66,13 +67,14 @@ import numpy as np
 
 from pbrl.log.reader import LogError, LogReader, next_segment
 from pbrl.log.recorder import LogWriter
+from pbrl.bus.chunks import SEGMENT_FIELDS, read_chunk
 from pbrl.bus.schema import (
-    Choice, Label, LabelAck, PreferenceQuery, Segment, encode, new_incarnation, pack, stamp,
-    unpack,
+    Choice, Label, LabelAck, MessageError, PreferenceQuery, Segment, encode, new_incarnation, pack,
+    stamp, unpack,
 )
+from pbrl.bus import topics as T
 from pbrl.bus.topics import ROOT, check_name
 from pbrl.bus.validate import MAX_ID_CHARS
-from reward_service.pool import _FIELDS, PoolError, SegmentPool
 
 TEACHER = "import"
 ACQUISITION = "import"
@@ -361,7 +363,7 @@ def read_steps(log_path: str | Path) -> LogSteps:
     with LogReader(log_path) as log:
         run_id = log.run_id
         summary = log.summary()
-        chunks = list(log.messages(["traj/*"]))
+        chunks = list(log.messages([T.TRAJ_ALL]))
     of_a_run = (any(t.topic.startswith(f"{ROOT}/{run_id}/") for t in summary.topics)
                 or any(r.get("run_id") for r in summary.segment_runs))
     if not run_id or not of_a_run:
@@ -373,37 +375,33 @@ def read_steps(log_path: str | Path) -> LogSteps:
         raise LogError(f"{log_path} has no trajectory chunks (traj/*): there are no steps for the "
                        "labels' indices to name; import a data set first (`pbrl offline import minari`)")
     chunks = _order_key(chunks)
-    unpacker = SegmentPool(1, 1)  # the pool's own reading of a chunk (absent qpos etc. as it fills them)
-    per_field: dict[str, list[np.ndarray]] = {f: [] for f in _FIELDS}
+    per_field: dict[str, list[np.ndarray]] = {f: [] for f in SEGMENT_FIELDS}
     meta = {k: [] for k in ("stream", "episode_id", "episode_step", "done", "seed", "replayable")}
     streams: dict[tuple[str, int, int], int] = {}
     starts, env_ids, at = [], [], 0
     for m in chunks:
         c, h = m.msg, m.msg.header
+        read = read_chunk(c, m.topic)
         try:
-            arrays = unpacker._unpack(c)
-            seeds = SegmentPool._reset_seeds(c, arrays, h.source_id)
-        except PoolError as exc:
-            raise LogError(f"{log_path}: chunk {h.seq} of {h.source_id} cannot be read: {exc}") from None
-        T = len(arrays["obs"])
-        eid, est = unpack(c.episode_id, "episode_id"), unpack(c.episode_step, "episode_step")
-        done = unpack(c.terminated, "terminated") | unpack(c.truncated, "truncated")
-        if not (len(eid) == len(est) == len(done) == T) or any(len(a) != T for a in arrays.values()):
-            raise LogError(f"{log_path}: chunk {h.seq} of {h.source_id}: its arrays disagree on the "
-                           "number of steps")
+            read.check_steps("episode_id", "episode_step", "terminated", "truncated")
+            arrays = read.segment_arrays()
+            seeds = read.replay_seeds()
+        except MessageError as exc:
+            raise LogError(f"{log_path}: chunk {h.seq} of {h.source_id} cannot be read: {exc.problem}") from None
+        eid, est, done = read.episode_id, read.episode_step, read.done
         key = (h.source_id, int(c.env_index), int(h.incarnation))
         sid = streams.setdefault(key, len(streams))
-        for f in _FIELDS:
+        for f in SEGMENT_FIELDS:
             per_field[f].append(arrays[f])
-        meta["stream"].append(np.full(T, sid, np.int64))
+        meta["stream"].append(np.full(read.steps, sid, np.int64))
         meta["episode_id"].append(eid.astype(np.int64))
         meta["episode_step"].append(est.astype(np.int64))
         meta["done"].append(done.astype(bool))
-        meta["seed"].append(np.full(T, -1, np.int64) if seeds is None else seeds.astype(np.int64))
-        meta["replayable"].append(np.full(T, seeds is not None))
+        meta["seed"].append(np.full(read.steps, -1, np.int64) if seeds is None else seeds.astype(np.int64))
+        meta["replayable"].append(np.full(read.steps, seeds is not None))
         starts.append(at)
         env_ids.append(c.env_id)
-        at += T
+        at += read.steps
     joined = {}
     for f, parts in per_field.items():
         shapes = {p.shape[1:] for p in parts}
@@ -444,7 +442,7 @@ def segment_at(steps: LogSteps, start: int, H: int) -> Segment:
     first = int(steps.episode_step[start])
     seg = Segment(source_id=source, env_index=env_index, episode_id=int(steps.episode_id[start]),
                   start_step=first, reset_seed=-1)
-    for f in _FIELDS:
+    for f in SEGMENT_FIELDS:
         pack(steps.arrays[f][start:start + H], getattr(seg, f))
     if steps.replayable[start] and steps.seed[start] >= 0:
         # the episode's actions from step 0 are in the log right before: the segment can be replayed
@@ -479,7 +477,7 @@ def _existing_queries(log_path) -> tuple[set[str], set[int]]:
     """The query ids the log holds, and the lengths of their segments."""
     ids, lengths = set(), set()
     with LogReader(log_path) as log:
-        for m in log.messages(["queries/issued"]):
+        for m in log.messages([T.QUERIES_ISSUED]):
             if m.msg is not None:
                 ids.add(m.msg.query_id)
                 lengths.add(len(unpack(m.msg.left.env_reward, "env_reward")))
@@ -590,9 +588,9 @@ def write_labeled_queries(log: str | Path, steps: LogSteps, queries: list[Prefer
             label = Label(query_id=query.query_id, labeler_id=annotator, teacher=teacher,
                           choice=choice, model_version=0)
             ack = LabelAck(query_id=query.query_id, labeler_id=annotator, accepted=True, labels_total=n + 1)
-            for topic, msg, source in (("queries/issued", query, SERVICE_SOURCE),
-                                       (f"labels/{annotator}", label, annotator),
-                                       (f"acks/{annotator}", ack, SERVICE_SOURCE)):
+            for topic, msg, source in ((T.QUERIES_ISSUED, query, SERVICE_SOURCE),
+                                       (T.labels_key(annotator), label, annotator),
+                                       (T.acks_key(annotator), ack, SERVICE_SOURCE)):
                 stamp(msg.header, steps.run_id, source, n, incarnation)
                 writer.write(prefix + topic, type(msg), encode(msg), log_time, msg.header.stamp_ns, n)
                 log_time += 1

@@ -16,6 +16,7 @@ import numpy as np
 
 from labeler.config import SCRIPTED, LabelerConfig
 from labeler.teachers import Teacher
+from pbrl.bus import topics as T
 from pbrl.config import ConfigError, from_dict
 from offline.import_labels import (LabelImportError, LogSteps, check_annotator, choice_counts, env_of, query_at,
                                 read_steps, write_labeled_queries)
@@ -31,7 +32,7 @@ def relabel_log(log_path: str, teacher: LabelerConfig) -> dict[str, int]:
     choices: dict[str, int] = {}
     try:
         with LogReader(log_path) as log:
-            for m in log.messages(["queries/issued"]):
+            for m in log.messages([T.QUERIES_ISSUED]):
                 choices[m.msg.query_id] = judge.label(m.msg)
     finally:
         judge.close()

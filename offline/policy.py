@@ -37,11 +37,9 @@ from pbrl.config import ConfigError
 from pbrl.log.reader import LogError, LogReader
 from pbrl.nets.policy import build_policy, spec_for_env
 from pbrl.bus.schema import label_value, unpack
+from pbrl.bus import topics as T
 
 log = logging.getLogger(__name__)
-
-ALGOS = ("iql", "cql", "ipl", "cpl")
-PREFERENCE_ALGOS = ("ipl", "cpl")   # learn from the labels directly: no reward model, no --reward
 
 
 @dataclass
@@ -78,8 +76,8 @@ class OfflinePolicyConfig:
     device: str = "auto"             # auto | cpu | cuda | cuda:N: where the updates run
 
     def __post_init__(self):
-        if self.algo not in ALGOS:
-            raise ConfigError(f"offline policy algo {self.algo!r} must be one of {', '.join(ALGOS)}")
+        if self.algo not in ALGORITHMS:
+            raise ConfigError(f"offline policy algo {self.algo!r} must be one of {', '.join(ALGORITHMS)}")
         if not 0 < self.cpl_bias <= 1:
             raise ConfigError(f"offline policy cpl_bias {self.cpl_bias} must be in (0, 1]")
         if not 0 < self.cpl_discount <= 1:
@@ -102,7 +100,7 @@ def logged_transitions(path: str) -> tuple[TensorDict, str]:
     rewards a step in its episode's context) and the env id."""
     parts, env_id = [], ""
     with LogReader(path) as log:
-        for m in log.messages(["traj/*"]):
+        for m in log.messages([T.TRAJ_ALL]):
             parts.append(add_episode_keys(chunk_to_transitions(m.msg, m.topic), m.msg))
             env_id = env_id or m.msg.env_id
     if not parts:
@@ -145,7 +143,8 @@ def _real_steps(obs: np.ndarray, action: np.ndarray) -> np.ndarray:
 def logged_pairs(path: str) -> LabeledPairs:
     """Every logged query with an accepted label that states a preference or a tie (skips left out),
     held out as the reward refit holds it out (the run's reward_service.heldout_fraction)."""
-    from offline.reward import read_labels, service_config
+    from offline.reward import service_config
+    from pbrl.log.labels import read_labels
     from reward_service.training import is_heldout
 
     logged = read_labels(path)
@@ -264,20 +263,6 @@ def _log_prob(policy, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     return policy.get_dist(td).log_prob(_flat(action)).view(lead)
 
 
-def _pair_scores(cfg: OfflinePolicyConfig, policy, loss, pairs: LabeledPairs) -> torch.Tensor:
-    """The learned preference of each pair, left over right, as a logit (unbiased): IPL's summed
-    implied rewards (mean over its Q-networks), CPL's summed α log π."""
-    with torch.no_grad():
-        if cfg.algo == "ipl":
-            obs, action, next_obs, valid = _segment_steps(pairs)
-            r = implied_rewards(loss, cfg, _flat(obs), _flat(action), _flat(next_obs)).mean(0)
-            score = (r.view(valid.shape) * valid).sum(-1)
-        else:
-            weights = cfg.cpl_discount ** torch.arange(pairs.obs.shape[2], device=pairs.obs.device)
-            score = cfg.cpl_alpha * (_log_prob(policy, pairs.obs, pairs.action) * pairs.real * weights).sum(-1)
-    return score[:, 0] - score[:, 1]
-
-
 def _accuracy(logits: torch.Tensor, y: torch.Tensor) -> float:
     decided = y != 0.5
     if not decided.any():
@@ -285,39 +270,48 @@ def _accuracy(logits: torch.Tensor, y: torch.Tensor) -> float:
     return float(((logits[decided] > 0) == (y[decided] > 0.5)).float().mean())
 
 
-def _loss(cfg: OfflinePolicyConfig, spec, policy, device: torch.device):
-    """The IQL (or CQL) loss of ``policy`` (already on ``device``), its critics built there too, so
-    that the loss shares the policy's parameters; IPL's is IQL's, its TD loss left unused."""
+def iql_loss(cfg: OfflinePolicyConfig, spec, policy, device: torch.device) -> IQLLoss:
+    """The IQL loss of ``policy`` (already on ``device``), its critics built there too, so that the
+    loss shares the policy's parameters."""
     qvalue = build_qvalue(spec, cfg.hidden).to(device)
-    if cfg.algo in ("iql", "ipl"):
-        value = ValueOperator(MLP(in_features=spec.obs_dim, out_features=1, num_cells=cfg.hidden,
-                                  activation_class=nn.ReLU), in_keys=["observation"]).to(device)
-        loss = IQLLoss(policy, qvalue, value, num_qvalue_nets=2, loss_function="l2",
-                       temperature=cfg.temperature, expectile=cfg.expectile, deactivate_vmap=True)
-    else:
-        loss = CQLLoss(policy, qvalue, loss_function="l2", alpha_init=1.0, with_lagrange=False,
-                       min_q_weight=cfg.cql_alpha, deactivate_vmap=True)
+    value = ValueOperator(MLP(in_features=spec.obs_dim, out_features=1, num_cells=cfg.hidden,
+                              activation_class=nn.ReLU), in_keys=["observation"]).to(device)
+    loss = IQLLoss(policy, qvalue, value, num_qvalue_nets=2, loss_function="l2",
+                   temperature=cfg.temperature, expectile=cfg.expectile, deactivate_vmap=True)
+    loss.make_value_estimator(gamma=cfg.gamma)
+    return loss.to(device)
+
+
+def cql_loss(cfg: OfflinePolicyConfig, spec, policy, device: torch.device) -> CQLLoss:
+    """The CQL loss of ``policy`` (already on ``device``), as :func:`iql_loss`."""
+    loss = CQLLoss(policy, build_qvalue(spec, cfg.hidden).to(device), loss_function="l2", alpha_init=1.0,
+                   with_lagrange=False, min_q_weight=cfg.cql_alpha, deactivate_vmap=True)
     loss.make_value_estimator(gamma=cfg.gamma)
     return loss.to(device)
 
 
 class _CriticUpdates:
-    """IQL, CQL (torchrl's losses on logged transitions) or IPL (IQL's value and policy losses,
-    the preference loss for Q): one gradient update per call, target critics soft-updated."""
+    """A torchrl loss with critics (a subclass's ``make_loss(cfg, spec, policy, device)``) on the
+    logged transitions: one gradient update per call, target critics soft-updated.
+
+    Every offline algorithm is a class built as ``(cfg, spec, policy, device, pairs)`` and called
+    as ``update(i, batch) -> losses``; one that learns from the labels directly (``from_labels``:
+    no reward model, no --reward) takes ``pairs`` and scores held-out pairs with ``pair_logits``."""
+
+    from_labels = False
 
     def __init__(self, cfg: OfflinePolicyConfig, spec, policy, device: torch.device, pairs: LabeledPairs | None):
         self.cfg, self.pairs = cfg, pairs
-        self.loss = _loss(cfg, spec, policy, device)
+        self.loss = self.make_loss(cfg, spec, policy, device)
         self.target = SoftUpdate(self.loss, tau=cfg.tau)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
         self.generator = torch.Generator().manual_seed(cfg.seed)
 
+    def losses(self, batch: TensorDict) -> dict:
+        return self.loss(batch)
+
     def __call__(self, i: int, batch: TensorDict) -> dict:
-        if self.cfg.algo == "ipl":
-            rows = torch.randint(len(self.pairs), (self.cfg.ipl_pairs,), generator=self.generator)
-            out = ipl_losses(self.loss, self.cfg, batch, self.pairs.select(rows.to(self.pairs.y.device)))
-        else:
-            out = self.loss(batch)
+        out = self.losses(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         self.optim.zero_grad(set_to_none=True)
         total.backward()
@@ -326,17 +320,56 @@ class _CriticUpdates:
         return out
 
 
+class _IQLUpdates(_CriticUpdates):
+    make_loss = staticmethod(iql_loss)
+
+
+class _CQLUpdates(_CriticUpdates):
+    make_loss = staticmethod(cql_loss)
+
+
+class _IPLUpdates(_CriticUpdates):
+    """IPL: IQL's value and policy losses, the preference loss on implied rewards for Q (IQL's
+    TD loss left unused)."""
+
+    from_labels = True
+    make_loss = staticmethod(iql_loss)
+
+    def losses(self, batch: TensorDict) -> dict:
+        rows = torch.randint(len(self.pairs), (self.cfg.ipl_pairs,), generator=self.generator)
+        return ipl_losses(self.loss, self.cfg, batch, self.pairs.select(rows.to(self.pairs.y.device)))
+
+    def pair_logits(self, pairs: LabeledPairs) -> torch.Tensor:
+        """The learned preference of each pair, left over right, as a logit (unbiased): the summed
+        implied rewards, mean over the Q-networks."""
+        with torch.no_grad():
+            obs, action, next_obs, valid = _segment_steps(pairs)
+            r = implied_rewards(self.loss, self.cfg, _flat(obs), _flat(action), _flat(next_obs)).mean(0)
+            score = (r.view(valid.shape) * valid).sum(-1)
+        return score[:, 0] - score[:, 1]
+
+
 class _CPLUpdates:
     """CPL: behaviour cloning on the logged transitions for the first cpl_bc_fraction of the
     updates, then the CPL loss on labeled pairs (plus cpl_bc_weight times the BC loss), with a
-    fresh optimiser from the switch on (as the authors)."""
+    fresh optimiser from the switch on (as the authors). No critic: the policy alone scores pairs."""
 
-    def __init__(self, cfg: OfflinePolicyConfig, policy, pairs: LabeledPairs):
+    from_labels = True
+
+    def __init__(self, cfg: OfflinePolicyConfig, spec, policy, device: torch.device, pairs: LabeledPairs):
         self.cfg, self.policy, self.pairs = cfg, policy, pairs
         self.bc_updates = int(cfg.cpl_bc_fraction * cfg.updates)
         self.optim = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
         self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.loss = None   # no critic: the policy alone scores the pairs
+
+    def pair_logits(self, pairs: LabeledPairs) -> torch.Tensor:
+        """The learned preference of each pair, left over right, as a logit (unbiased): the summed
+        α log π."""
+        cfg = self.cfg
+        with torch.no_grad():
+            weights = cfg.cpl_discount ** torch.arange(pairs.obs.shape[2], device=pairs.obs.device)
+            score = cfg.cpl_alpha * (_log_prob(self.policy, pairs.obs, pairs.action) * pairs.real * weights).sum(-1)
+        return score[:, 0] - score[:, 1]
 
     def __call__(self, i: int, batch: TensorDict) -> dict:
         cfg = self.cfg
@@ -358,13 +391,18 @@ class _CPLUpdates:
         return out
 
 
+# --algo name -> its updates
+ALGORITHMS: dict[str, type] = {"iql": _IQLUpdates, "cql": _CQLUpdates, "ipl": _IPLUpdates, "cpl": _CPLUpdates}
+
+
 def train(path: str, cfg: OfflinePolicyConfig, reward_model=None) -> dict:
     """Fit the policy on ``cfg.device``; returns its evaluation (true reward) beside a random
     policy's, and the policy (on the CPU). ipl and cpl read the log's labels themselves and take no
     reward model; their ``labels`` are the pairs trained on, ``heldout_accuracy`` the learned
     preference's on the held-out ones (None for iql and cql, whose reward model is scored by its
     refit)."""
-    preference = cfg.algo in PREFERENCE_ALGOS
+    algorithm = ALGORITHMS[cfg.algo]
+    preference = algorithm.from_labels
     if preference and reward_model is not None:
         raise ConfigError(f"offline {cfg.algo} learns from the log's labels directly: it takes no reward model")
     device = devices.resolve(cfg.device, "offline policy device")
@@ -391,7 +429,7 @@ def train(path: str, cfg: OfflinePolicyConfig, reward_model=None) -> dict:
         labeled = labeled.to(device)
         pairs, heldout = labeled.select(~labeled.heldout), labeled.select(labeled.heldout)
     policy = build_policy(spec).to(device)
-    update = _CPLUpdates(cfg, policy, pairs) if cfg.algo == "cpl" else _CriticUpdates(cfg, spec, policy, device, pairs)
+    update = algorithm(cfg, spec, policy, device, pairs)
     buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0], device=device), batch_size=cfg.batch_size,
                           generator=torch.Generator().manual_seed(cfg.seed))
     buffer.extend(data.select("observation", "action", ("next", "observation"), ("next", "reward"),
@@ -405,8 +443,7 @@ def train(path: str, cfg: OfflinePolicyConfig, reward_model=None) -> dict:
     seconds = time.monotonic() - started
     accuracy = None
     if preference:
-        accuracy = _accuracy(_pair_scores(cfg, policy, update.loss, heldout), heldout.y) \
-            if len(heldout) else math.nan
+        accuracy = _accuracy(update.pair_logits(heldout), heldout.y) if len(heldout) else math.nan
     policy = policy.to("cpu")   # evaluation and PolicyWeights take a CPU policy
     returned, _, _ = evaluate(policy, env_id, cfg.eval_episodes, seed=20_000 + cfg.seed)
     return {"env": env_id, "transitions": int(data.shape[0]), "updates": cfg.updates,
@@ -425,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="pbrl offline policy", description=__doc__)
     p.add_argument("file", help="a run folder or its log file (all segments are read)")
-    p.add_argument("--algo", choices=ALGOS, help="iql (default), cql: on a refit or the env reward; "
+    p.add_argument("--algo", choices=tuple(ALGORITHMS), help="iql (default), cql: on a refit or the env reward; "
                                                  "ipl, cpl: on the log's labels, no reward model")
     p.add_argument("--updates", type=int, help="gradient updates (default 20000)")
     p.add_argument("--reward", choices=("model", "env"),
@@ -445,13 +482,14 @@ def main(argv: list[str] | None = None) -> int:
     values.update({k: v for k, v in (("algo", args.algo), ("updates", args.updates), ("device", args.device))
                    if v is not None})
     cfg = from_dict(OfflinePolicyConfig, values, "offline policy")
-    if cfg.algo in PREFERENCE_ALGOS and (args.reward is not None or args.reward_model is not None):
+    from_labels = ALGORITHMS[cfg.algo].from_labels
+    if from_labels and (args.reward is not None or args.reward_model is not None):
         flag = f"--reward {args.reward}" if args.reward is not None else f"--reward-model {args.reward_model}"
         p.error(f"{flag} does not apply to --algo {cfg.algo}: it learns from the log's "
                 f"labels directly, with no reward (model or env); leave {flag.split()[0]} out")
     devices.resolve(cfg.device, "--device")   # refused before the log is read
     model = None
-    if cfg.algo not in PREFERENCE_ALGOS and args.reward != "env":
+    if not from_labels and args.reward != "env":
         from offline.reward import refit, service_config
 
         fitted = refit(args.file, service_config(
@@ -459,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(fitted.lines()))
         model = fitted.model
     result = train(args.file, cfg, model)
-    if cfg.algo in PREFERENCE_ALGOS:
+    if from_labels:
         source = f"{result['labels']} labeled pairs, no reward model"
         if result["heldout"]:
             source += f"; held-out preference accuracy {result['heldout_accuracy']:.3f} on {result['heldout']}"

@@ -25,13 +25,15 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from pbrl import devices
+from pbrl.bus import topics as T
 from pbrl.config import from_dict, merge, parse_overrides
+from pbrl.log.labels import read_labels
 from pbrl.log.reader import LogError, LogReader
 from pbrl.nets.preference_transformer import (
     PreferenceTransformerEnsemble,
@@ -39,16 +41,15 @@ from pbrl.nets.preference_transformer import (
     episode_windows,
     window_rewards,
 )
-from pbrl.nets.reward import model_from_snapshot
-from pbrl.bus.schema import PreferenceQuery, encode, label_value, unpack
+from pbrl.nets.reward_models import RewardModel, build_reward_model
+from pbrl.bus.schema import encode, label_value, unpack
 from reward_service.config import RewardServiceConfig
+from reward_service.fit_methods.rime import WarmStartData
+from reward_service.fit_methods.surf import UnlabelledSegments
 from reward_service.pool import PoolError, SegmentPool
 from reward_service.training import (
     LabelSet,
-    RewardModel,
-    WarmStartData,
     agreement,
-    build_reward_model,
     fit,
     preference_logits,
     segment_inputs,
@@ -57,46 +58,10 @@ from reward_service.training import (
 )
 
 
-@dataclass
-class LoggedLabels:
-    queries: dict[str, PreferenceQuery] = field(default_factory=dict)   # issued, by id, in order
-    choices: dict[str, int] = field(default_factory=dict)               # accepted label per query id
-    label_msgs: dict = field(default_factory=dict)                      # the accepted Label messages
-    online: RewardModel | None = None                                    # the last model version
-    config: dict = field(default_factory=dict)
-
-
-def read_labels(path: str) -> LoggedLabels:
-    out = LoggedLabels()
-    sent: dict = {}
-    accepted: set[str] = set()
-    with LogReader(path) as log:
-        out.config = log.summary().config or {}
-        for m in log.messages(["queries/issued", "labels/*", "acks/*", "reward/model"]):
-            msg = m.msg
-            kind = m.topic.split("/")[2]
-            if kind == "queries":
-                out.queries[msg.query_id] = msg
-            elif kind == "labels":
-                sent.setdefault(msg.query_id, msg)   # the first: the service accepts a query's label once
-            elif kind == "acks" and msg.accepted:
-                accepted.add(msg.query_id)
-            elif kind == "reward":
-                out.online = model_from_snapshot(msg)
-    for qid in out.queries:
-        if qid in accepted and qid in sent:
-            out.label_msgs[qid] = sent[qid]
-            out.choices[qid] = sent[qid].choice
-    if not out.queries:
-        raise LogError(f"{path} has no queries/issued messages: it is not a preference run's log "
-                       "(or it was recorded before queries were logged)")
-    return out
-
-
 def logged_chunks(path: str) -> list:
     """Every logged trajectory chunk (LoggedMessage, log-time order)."""
     with LogReader(path) as log:
-        chunks = list(log.messages(["traj/*"]))
+        chunks = list(log.messages([T.TRAJ_ALL]))
     if not chunks:
         raise LogError(f"{path} has no trajectory chunks (traj/*)")
     return chunks
@@ -333,8 +298,8 @@ def refit(path: str, cfg: RewardServiceConfig, relabeled: dict[str, int] | None 
         refs, _, _ = logged_steps(chunks, cfg.norm_samples, rng)
         warm = WarmStartData(template.inputs(obs, None if cfg.state_only else act).numpy(),
                              obs.reshape(len(obs), -1), refs.reshape(len(refs), -1))
-    unlabelled, unlabelled_return = surf_segments(logged.queries.values(), cfg) if cfg.surf else (None, None)
-    result = fit(template, data, cfg, rng, unlabelled, unlabelled_return, warm)
+    unlabelled = surf_segments(logged.queries.values(), cfg) if cfg.surf else None
+    result = fit(template, data, cfg, rng, {"surf": unlabelled, "rime_warm_start": warm})
     refit_env_agreement = None
     if isinstance(result.model, PreferenceTransformerEnsemble):   # a step's reward needs its episode
         # its own stream of draws, so that the test pairs below are the MLP refit's
@@ -370,7 +335,7 @@ def refit(path: str, cfg: RewardServiceConfig, relabeled: dict[str, int] | None 
         relabeled=len(relabeled or {}), changed=changed, test_set=held_out, pairs=judged)
 
 
-def surf_segments(queries, cfg: RewardServiceConfig) -> tuple[np.ndarray, np.ndarray]:
+def surf_segments(queries, cfg: RewardServiceConfig) -> UnlabelledSegments:
     """SURF's unlabelled segments offline: the queried segments (random new pairs of them are
     unlabelled; the test set's segments are never among them), as net inputs [U, H, D], and their
     env returns [U] for the pseudo-labels' audit."""
@@ -378,7 +343,7 @@ def surf_segments(queries, cfg: RewardServiceConfig) -> tuple[np.ndarray, np.nda
     obs = np.stack([unpack(seg.obs) for seg in segments])
     act = np.stack([unpack(seg.action) for seg in segments])
     returns = np.array([float(unpack(seg.env_reward).sum()) for seg in segments])
-    return segment_inputs(obs, act, cfg.state_only), returns
+    return UnlabelledSegments(segment_inputs(obs, act, cfg.state_only), returns)
 
 
 def service_config(path: str, overrides: dict, device: str | None = None) -> RewardServiceConfig:

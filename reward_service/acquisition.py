@@ -1,14 +1,24 @@
 """Acquisition functions: which candidate pairs to ask a labeler about.
 
-:func:`choose` is the service's one entry point, and this module the one place that knows the
-functions by name (:data:`NAMES`, which the config checks against). All but the model-free ones
-work on the per-member preference probabilities p [K, N] (p[k, n] = P̂_k[σ⁰ ≻ σ¹] of candidate n,
-K ensemble members, N candidate pairs).
+:func:`choose` is the service's one entry point. The functions are registered by name
+(:data:`ACQUISITIONS`; :func:`names` is what the config checks ``reward_service.acquisition``
+against), so that a new one is one file (in-tree, or out of tree through reward_service.extensions):
+
+    @register_score("confident", tiebreak=entropy)     # a score per pair: top m asked
+    def confident(p):                                  # p [K, N] -> [N], higher: more worth asking
+        return np.abs(p.mean(axis=0) - 0.5)
+
+    @register("my_batch", uses_features=True)          # a whole selector
+    def my_batch(candidates, m, rng):                  # -> (indices [m], scores [m])
+        ...
+
+All but the model-free ones work on the per-member preference probabilities p [K, N] (p[k, n] =
+P̂_k[σ⁰ ≻ σ¹] of candidate n, K ensemble members, N candidate pairs).
 
 - Scores (:data:`SCORES`, top m by score, higher is more worth asking): disagreement (std over
   members), entropy H(p̄), BALD H(p̄) − mean_k H(p_k), and the vote-based variation ratio
   (Freeman 1965): each member votes, score 1 − (votes for the modal answer)/K.
-  With few members its values tie often; ties are broken by H(p̄) (:data:`TIEBREAK`), then at
+  With few members its values tie often; ties are broken by H(p̄) (its ``tiebreak``), then at
   random.
 - k-center greedy (BPref) covers the candidates' features [N, D], away from already labelled
   pairs; kcenter_disagreement / kcenter_entropy (BPref's kcenter_disagree_sampling /
@@ -38,28 +48,109 @@ import numpy as np
 _EPS = 1e-12
 
 
+@dataclass
+class Candidates:
+    """What a selector chooses among: ``count`` candidate pairs; ``p`` [K, N] their per-member
+    probabilities (for selectors that use the model); ``features`` [N, D] and ``centers`` [C, D]
+    the candidates' and the recently labelled pairs' standardised features (for those that use
+    features; centers None without labels)."""
+
+    count: int
+    p: np.ndarray | None = None
+    features: np.ndarray | None = None
+    centers: np.ndarray | None = None
+
+
+Selector = Callable[[Candidates, int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """A registered acquisition function: ``select(candidates, m, rng)`` -> indices of the m pairs
+    to ask about (m at most the candidates) and their scores [m]. ``uses_model``: it needs p
+    (without a model yet, ``without_model`` runs instead); ``uses_features``: it needs features;
+    ``recent_episodes``: its candidates come from the last near_on_policy_episodes episodes."""
+
+    select: Selector
+    uses_model: bool = True
+    uses_features: bool = False
+    without_model: str = "uniform"
+    recent_episodes: bool = False
+
+
+ACQUISITIONS: dict[str, Acquisition] = {}   # by name, in registration order
+SCORES: dict[str, Callable[[np.ndarray], np.ndarray]] = {}   # the per-pair scores among them
+
+
+def register(name: str, *, uses_model: bool = True, uses_features: bool = False,
+             without_model: str = "uniform", recent_episodes: bool = False):
+    """Decorator: register a selector ``select(candidates, m, rng) -> (indices [m], scores [m])``
+    as acquisition function ``name`` (see :class:`Acquisition`). A name taken already is a
+    ValueError, and so is a ``without_model`` that is not a registered model-free one."""
+    def add(select: Selector) -> Selector:
+        if name in ACQUISITIONS:
+            raise ValueError(f"acquisition function {name!r} is already registered")
+        if uses_model and (without_model not in ACQUISITIONS or ACQUISITIONS[without_model].uses_model):
+            raise ValueError(f"acquisition function {name!r}: without_model={without_model!r} must name a "
+                             f"registered acquisition function that does not use the model")
+        ACQUISITIONS[name] = Acquisition(select, uses_model, uses_features, without_model, recent_episodes)
+        return select
+    return add
+
+
+def register_score(name: str, tiebreak: Callable[[np.ndarray], np.ndarray] | None = None):
+    """Decorator: register ``score(p [K, N]) -> [N]`` (higher: more worth asking) as acquisition
+    function ``name``, which asks about the m candidates of the highest scores, ties broken by the
+    higher ``tiebreak(p)`` where given, then at random; uniform while there is no model."""
+    def add(score: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.ndarray]:
+        def select(candidates: Candidates, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+            scores = score(candidates.p)
+            idx = _top(scores, m, rng, None if tiebreak is None else tiebreak(candidates.p))
+            return idx, scores[idx]
+
+        register(name)(select)
+        SCORES[name] = score
+        return score
+    return add
+
+
+def names() -> tuple[str, ...]:
+    """Every registered acquisition function's name (what reward_service.acquisition takes)."""
+    return tuple(ACQUISITIONS)
+
+
+@register("uniform", uses_model=False)
+def uniform(candidates: Candidates, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """m candidates at random, without replacement."""
+    return rng.choice(candidates.count, m, replace=False), np.zeros(m)
+
+
 def binary_entropy(p: np.ndarray) -> np.ndarray:
     """H(p) in nats, elementwise; 0 at p in {0, 1}. In float64 (1 - 1e-12 is 1 in float32)."""
     p = np.clip(np.asarray(p, np.float64), _EPS, 1 - _EPS)
     return -(p * np.log(p) + (1 - p) * np.log(1 - p))
 
 
+@register_score("disagreement")
 def disagreement(p: np.ndarray) -> np.ndarray:
     """Std over members of p: [K, N] -> [N] (Christiano et al.'s choice)."""
     return p.std(axis=0)
 
 
+@register_score("entropy")
 def entropy(p: np.ndarray) -> np.ndarray:
     """Entropy of the mean prediction H(p̄): [K, N] -> [N]."""
     return binary_entropy(p.mean(axis=0))
 
 
+@register_score("bald")
 def bald(p: np.ndarray) -> np.ndarray:
     """Mutual information H(p̄) - mean_k H(p_k): [K, N] -> [N]. Zero where all members say 0.5;
     high where members are confident and disagree."""
     return np.maximum(binary_entropy(p.mean(axis=0)) - binary_entropy(p).mean(axis=0), 0.0)
 
 
+@register_score("variation_ratio", tiebreak=entropy)
 def variation_ratio(p: np.ndarray) -> np.ndarray:
     """Vote-based variation ratio 1 - f/K: [K, N] -> [N], f the votes for the modal answer.
 
@@ -69,18 +160,12 @@ def variation_ratio(p: np.ndarray) -> np.ndarray:
     off the mode, over the members as posterior samples. The active reward modelling thesis
     (§4.2.3) writes it 1 - max_c p(y = c) with the averaged prediction p̄, which for two answers
     ranks exactly like H(p̄); counting votes is what makes it a different function. Its values
-    are multiples of 1/(2K) and tie often: :func:`select` breaks ties by H(p̄)."""
+    are multiples of 1/(2K) and tie often: ties are broken by H(p̄)."""
     k = p.shape[0]
     votes = (p > 0.5).sum(axis=0) + 0.5 * (p == 0.5).sum(axis=0)   # for σ⁰, in halves exactly
     return 1.0 - np.maximum(votes, k - votes) / k
 
 
-SCORES = {"disagreement": disagreement, "entropy": entropy, "bald": bald,
-          "variation_ratio": variation_ratio}
-TIEBREAK = {"variation_ratio": entropy}   # a score's secondary key, where its values tie often
-COMBINED = {"kcenter_disagreement": "disagreement", "kcenter_entropy": "entropy"}  # -> its score
-MODEL_FREE = ("uniform", "near_on_policy")
-NAMES = ("uniform", *SCORES, "kcenter", *COMBINED, "batchbald", "near_on_policy")
 KCENTER_LABELLED_PAIRS = 2000   # the most recent labelled pairs k-center keeps its picks away from
 KCENTER_UNCERTAIN_FRACTION = 0.5  # kcenter_<score> covers this most uncertain part of the candidates
                                   # (BPref: half of mb_size * large_batch), at least m of them
@@ -210,38 +295,57 @@ def _merge_configs(weight: np.ndarray, post: np.ndarray, most: int, grid: int) -
     return merged, post, grid
 
 
+@register("kcenter", uses_model=False, uses_features=True)
+def _kcenter(candidates: Candidates, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    return kcenter_greedy(candidates.features, m, candidates.centers), np.zeros(m)
+
+
+def _kcenter_of(score: Callable[[np.ndarray], np.ndarray]) -> Selector:
+    """kcenter_<score>: :func:`kcenter_uncertain` by ``score``, scored by it."""
+    def select(candidates: Candidates, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        scores = score(candidates.p)
+        idx = kcenter_uncertain(scores, candidates.features, m, rng, candidates.centers)
+        return idx, scores[idx]
+    return select
+
+
+register("kcenter_disagreement", uses_features=True, without_model="kcenter")(_kcenter_of(disagreement))
+register("kcenter_entropy", uses_features=True, without_model="kcenter")(_kcenter_of(entropy))
+
+
+@register("batchbald")
+def _batchbald(candidates: Candidates, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    return batchbald(candidates.p, m, rng)
+
+
+register("near_on_policy", uses_model=False, recent_episodes=True)(uniform)
+
+
+def registered(name: str) -> Acquisition:
+    """The acquisition function registered as ``name``; ValueError naming the known ones."""
+    if name not in ACQUISITIONS:
+        raise ValueError(f"unknown acquisition function {name!r}; known: {', '.join(ACQUISITIONS)}")
+    return ACQUISITIONS[name]
+
+
 def select(name: str, m: int, rng: np.random.Generator, p: np.ndarray | None = None,
            features: np.ndarray | None = None, centers: np.ndarray | None = None,
            n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the ``m`` candidates to ask about, and their scores.
 
-    ``p`` [K, N] is needed by the score functions, batchbald and kcenter_<score>, ``features``
-    [N, D] by kcenter and kcenter_<score>; the model-free choices need only ``n`` (or either
-    array, for N). Ties are broken at random (variation_ratio's first by H(p̄)). Scores: the
-    function's own (kcenter: 0; kcenter_<score>: that score; batchbald: each pick's joint-MI gain)."""
+    ``p`` [K, N] is needed by the functions that use the model (the score functions, batchbald,
+    kcenter_<score>), ``features`` [N, D] by those that use features (kcenter, kcenter_<score>);
+    the model-free choices need only ``n`` (or either array, for N). Ties are broken at random
+    (variation_ratio's first by H(p̄)). Scores: the function's own (kcenter: 0; kcenter_<score>:
+    that score; batchbald: each pick's joint-MI gain)."""
     count = n if n is not None else (p.shape[1] if p is not None else len(features))
     m = min(m, count)
-    if name in MODEL_FREE:
-        idx = rng.choice(count, m, replace=False)
-        return idx, np.zeros(m)
-    if name not in NAMES:
-        raise ValueError(f"unknown acquisition function {name!r}; known: {', '.join(NAMES)}")
-    if name in ("kcenter", *COMBINED) and features is None:
+    function = registered(name)
+    if function.uses_features and features is None:
         raise ValueError(f"{name} needs candidate features")
-    if name == "kcenter":
-        idx = kcenter_greedy(features, m, centers)
-        return idx, np.zeros(m)
-    if p is None:
+    if function.uses_model and p is None:
         raise ValueError(f"{name} needs per-member probabilities p [K, N]")
-    if name == "batchbald":
-        return batchbald(p, m, rng)
-    if name in COMBINED:
-        scores = SCORES[COMBINED[name]](p)
-        idx = kcenter_uncertain(scores, features, m, rng, centers)
-        return idx, scores[idx]
-    scores = SCORES[name](p)
-    idx = _top(scores, m, rng, TIEBREAK[name](p) if name in TIEBREAK else None)
-    return idx, scores[idx]
+    return function.select(Candidates(count, p, features, centers), m, rng)
 
 
 @dataclass
@@ -324,9 +428,11 @@ def choose(name: str, m: int, pool, rng: np.random.Generator, *, oversampling: i
     kcenter); ``segment_features(sids)``: features [n, F] of segments and
     ``labelled_pairs(limit)``: features [C, 2F] of up to ``limit`` recent labelled pairs (None
     without labels), both for kcenter and kcenter_<score>."""
-    if pair_probs is None:
-        name = "kcenter" if name in COMBINED else "uniform" if name in (*SCORES, "batchbald") else name
-    left, right = pool.draw_pairs(m * oversampling, rng, recent_episodes if name == "near_on_policy" else 0)
+    function = registered(name)
+    if pair_probs is None and function.uses_model:
+        name = function.without_model
+        function = registered(name)
+    left, right = pool.draw_pairs(m * oversampling, rng, recent_episodes if function.recent_episodes else 0)
     if len(left) == 0:
         return None
     if repeated is not None:
@@ -334,9 +440,9 @@ def choose(name: str, m: int, pool, rng: np.random.Generator, *, oversampling: i
         left, right = np.concatenate([left, copies[0]]), np.concatenate([right, copies[1]])
     count = len(left)
     p = features = centers = None
-    if name in (*SCORES, *COMBINED, "batchbald"):
+    if function.uses_model:
         p = pair_probs(left, right)
-    if name in ("kcenter", *COMBINED):
+    if function.uses_features:
         features, centers = _standardised(np.concatenate([segment_features(left), segment_features(right)], axis=1),
                                           labelled_pairs(KCENTER_LABELLED_PAIRS))
     idx, scores = select(name, m, rng, p=p, features=features, centers=centers, n=count)

@@ -11,7 +11,9 @@ from dataclasses import dataclass, field
 
 from pbrl import devices, envs
 from pbrl.config import ENV_SPEC, ConfigError
-from reward_service.acquisition import NAMES as ACQUISITIONS
+from reward_service import extensions
+from reward_service.acquisition import names as acquisition_names
+from reward_service.fit_methods import in_package, package_settings, registered, settings_of
 
 REWARD_MODELS = ("mlp", "transformer")
 RETRAIN_MODES = ("scratch", "finetune")
@@ -21,7 +23,10 @@ MAX_REPEAT_PAIR = 100_000   # copies of the repeated pair: candidates are scored
 
 
 @dataclass
-class RewardServiceConfig:
+class RewardServiceConfig(*package_settings()):   # the keys of reward_service/fit_methods/'s methods
+    extensions: list = field(default_factory=list)  # modules or .py files imported before the rest is
+                                       # checked, where out-of-tree acquisition functions and fit
+                                       # methods register (reward_service/extensions.py)
     seed: int = 0
     torch_threads: int = 1
     device: str = "auto"               # auto | cpu | cuda | cuda:N: where the ensemble trains, serves
@@ -58,22 +63,9 @@ class RewardServiceConfig:
     crop_min: int = 0                  # temporal cropping (SURF, QPA): train each pair on sub-segments
     crop_max: int = 0                  # of one random length in [crop_min, crop_max] at independent
                                        # offsets in σ⁰, σ¹ (held-out accuracy on full ones); 0/0: off
-    surf: bool = False                 # SURF's pseudo-labels of unlabelled pool pairs (training.py)
-    surf_ratio: int = 4                # unlabelled pairs drawn per labelled pair of a minibatch (SURF's
-                                       # μ = 4); 0: off
-    surf_tau: float = 0.99             # pseudo-label a pair when max(p̄, 1 − p̄) > surf_tau
-    surf_weight: float = 1.0           # λ, the weight of the pseudo-labels' loss
-    surf_segments: int = 2000          # pool segments handed to a fit for SURF (memory bound)
-    rime: bool = False                 # RIME's denoising: train each epoch on trusted and flipped labels
-    rime_alpha: float = 0.5            # trust KL(ỹ‖P̂) < −ln ρ + α·ρ + min(β_t·s_KL, 3) (α ∈ (0, 0.5];
-                                       # ρ and s_KL as the paper's code has them: training.py)
-    rime_beta_max: float = 3.0         # β_t, linear over a fit's epochs from beta_max to beta_min
-    rime_beta_min: float = 1.0
-    rime_tau_upper: float = 6.907755278982137  # flip a label whose KL(ỹ‖P̂) exceeds it (3 ln 10, the code's)
-    rime_warm_start_steps: int = 0     # RIME's warm start: gradient steps regressing r̂ on the pool's
-                                       # k-NN state-entropy reward before the first fit, which then
-                                       # fine-tunes it (later fits follow retrain); 0: off
-    rime_warm_start_k: int = 5         # the k of the warm start's k-th nearest neighbour
+    fit_methods: dict = field(default_factory=dict)  # an extension's fit methods to run, by name,
+                                       # with their settings: {name: {key: value}} (the methods of
+                                       # reward_service/fit_methods/ have flat keys: surf, rime_alpha, ...)
 
     # the segment pool
     segment_length: int = 50
@@ -117,12 +109,13 @@ class RewardServiceConfig:
     metrics_interval_s: float = 2.0
 
     def __post_init__(self):
+        extensions.load(self.extensions, "reward_service.extensions")
         if self.env:
             self.env = envs.key(self.env)
         devices.check(self.device, "reward_service.device")
-        if self.acquisition not in ACQUISITIONS:
+        if self.acquisition not in acquisition_names():
             raise ConfigError(f"reward_service.acquisition {self.acquisition!r} is not one of "
-                              f"{', '.join(ACQUISITIONS)}")
+                              f"{', '.join(acquisition_names())}")
         self._check_model()
         if self.retrain not in RETRAIN_MODES:
             raise ConfigError(f"reward_service.retrain {self.retrain!r} is not one of {', '.join(RETRAIN_MODES)}")
@@ -160,7 +153,7 @@ class RewardServiceConfig:
             raise ConfigError(f"reward_service.crop_min and crop_max must be both 0 (no cropping) or "
                               f"1 <= crop_min <= crop_max <= segment_length={self.segment_length}, not "
                               f"crop_min={self.crop_min}, crop_max={self.crop_max}")
-        self._check_surf_rime()
+        self._check_fit_methods()
         self._check_label_schedule()
         self._check_repeat_pair()
         points = self.budget_schedule
@@ -181,10 +174,6 @@ class RewardServiceConfig:
         if self.transformer_embed_dim % self.transformer_heads:
             raise ConfigError(f"reward_service.transformer_heads={self.transformer_heads} must divide "
                               f"transformer_embed_dim={self.transformer_embed_dim}")
-        if self.model == "transformer" and self.rime_warm_start_steps:
-            raise ConfigError("reward_service.rime_warm_start_steps regresses a per-step reward on single "
-                              "steps, which a Preference Transformer (model=transformer) does not have: "
-                              "set rime_warm_start_steps=0 or model=mlp")
 
     def _check_repeat_pair(self) -> None:
         n = self.repeat_pair
@@ -214,28 +203,27 @@ class RewardServiceConfig:
                 f"total env steps (pbrl local sets it from --steps), above first_round_steps="
                 f"{self.first_round_steps}; it is {self.schedule_steps}: set reward_service.schedule_steps")
 
-    def _check_surf_rime(self) -> None:
+    def _check_fit_methods(self) -> None:
         if not 0.0 <= self.early_stopping_fraction < 1.0:
             raise ConfigError(f"reward_service.early_stopping_fraction must be in [0, 1), "
                               f"not {self.early_stopping_fraction}")
-        for name in ("surf_ratio", "rime_warm_start_steps"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"reward_service.{name} must be >= 0, not {getattr(self, name)}")
-        if self.surf_segments < 2:
-            raise ConfigError(f"reward_service.surf_segments must be at least 2, not {self.surf_segments}")
-        if not 0.5 <= self.surf_tau < 1.0:
-            raise ConfigError(f"reward_service.surf_tau must be in [0.5, 1), not {self.surf_tau}")
-        if self.surf_weight < 0:
-            raise ConfigError(f"reward_service.surf_weight must be >= 0, not {self.surf_weight}")
-        if self.rime_alpha <= 0 or self.rime_tau_upper <= 0:
-            raise ConfigError(f"reward_service.rime_alpha and rime_tau_upper must be > 0, not "
-                              f"{self.rime_alpha} and {self.rime_tau_upper}")
-        if not 0 <= self.rime_beta_min <= self.rime_beta_max:
-            raise ConfigError(f"reward_service.rime_beta_min and rime_beta_max must satisfy 0 <= min <= max, "
-                              f"not {self.rime_beta_min} and {self.rime_beta_max}")
-        if not 1 <= self.rime_warm_start_k < self.norm_samples:
-            raise ConfigError(f"reward_service.rime_warm_start_k must be in [1, norm_samples="
-                              f"{self.norm_samples}), not {self.rime_warm_start_k}")
+        methods = registered()
+        if not isinstance(self.fit_methods, dict):
+            raise ConfigError(f"reward_service.fit_methods must be a mapping of method names to their "
+                              f"settings, not {self.fit_methods!r}")
+        for name, settings in self.fit_methods.items():
+            if name not in methods:
+                raise ConfigError(f"reward_service.fit_methods: no fit method {name!r}; the registered ones "
+                                  f"are {', '.join(methods)}")
+            if in_package(methods[name]):
+                raise ConfigError(f"reward_service.fit_methods: {name!r} is set by its own keys in "
+                                  f"reward_service (its {methods[name].Config.__name__})")
+            if not isinstance(settings, dict):
+                raise ConfigError(f"reward_service.fit_methods.{name} must be a mapping of keys, not {settings!r}")
+        for cls in methods.values():
+            settings = settings_of(cls, self)
+            if settings is not None:
+                cls.check(settings, self)
 
     @property
     def queue_target(self) -> int:

@@ -36,14 +36,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbrl.bus.schema import Segment, TrajectoryChunk, pack, unpack
+from pbrl.bus.chunks import SEGMENT_FIELDS, read_chunk
+from pbrl.bus.schema import MessageError, Segment, TrajectoryChunk, pack
 
 
 class PoolError(ValueError):
     """A chunk the pool cannot take (inconsistent arrays, another environment's shapes)."""
-
-
-_FIELDS = ("obs", "action", "env_reward", "qpos", "qvel", "sim_time")
 
 
 class _ActionLog:
@@ -81,7 +79,7 @@ class _Stream:
     seed: int = -1          # the episode's reset seed where re-simulation is wanted, else -1
     actions: _ActionLog | None = None   # every action since step 0, for segments' prefixes
     no_prefix: bool = False  # re-simulation wanted but impossible (first seen mid-episode)
-    buffered: dict[str, list[np.ndarray]] = field(default_factory=lambda: {f: [] for f in _FIELDS})
+    buffered: dict[str, list[np.ndarray]] = field(default_factory=lambda: {f: [] for f in SEGMENT_FIELDS})
     length: int = 0
 
 
@@ -123,19 +121,20 @@ class SegmentPool:
 
     def add_chunk(self, chunk: TrajectoryChunk, source_id: str, incarnation: int = 0) -> int:
         """Cut a chunk into the pool; returns the number of segments it completed."""
-        arrays = self._unpack(chunk)
-        seeds = self._reset_seeds(chunk, arrays, source_id)
-        episode_id = unpack(chunk.episode_id, "episode_id")
-        episode_step = unpack(chunk.episode_step, "episode_step")
-        done = unpack(chunk.terminated, "terminated") | unpack(chunk.truncated, "truncated")
-        T = len(episode_id)
-        if not (len(episode_step) == len(done) == T) or any(len(a) != T for a in arrays.values()):
-            raise PoolError(f"chunk from {source_id}: arrays disagree on the number of steps "
-                            f"({ {k: len(v) for k, v in arrays.items()} }, episode_id {T})")
+        read = read_chunk(chunk)
+        try:
+            read.check_steps("episode_id", "episode_step", "terminated", "truncated")
+            arrays = read.segment_arrays()
+            seeds = read.replay_seeds()
+        except MessageError as exc:
+            raise PoolError(f"chunk from {source_id}: {exc.problem}") from None
+        self._check_shapes(arrays)
+        episode_id, episode_step, done = read.episode_id, read.episode_step, read.done
+        steps = read.steps
         pieces = []   # (first, last) of each episode's steps in the chunk
         start = 0
-        for t in range(T):
-            if t == T - 1 or done[t] or episode_id[t + 1] != episode_id[t]:
+        for t in range(steps):
+            if t == steps - 1 or done[t] or episode_id[t + 1] != episode_id[t]:
                 pieces.append((start, t))
                 start = t + 1
         if seeds is not None:
@@ -150,7 +149,7 @@ class SegmentPool:
             raise PoolError(f"chunk from {source_id} is of env {chunk.env_id!r}; this pool holds "
                             f"{self.env_id!r}: run one reward service per environment")
         self.stats["chunks"] += 1
-        self.stats["env_steps"] += T
+        self.stats["env_steps"] += steps
         key = (source_id, int(chunk.env_index))
         made = 0
         for a, b in pieces:
@@ -160,34 +159,13 @@ class SegmentPool:
                                  None if seeds is None else int(seeds[a]))
         return made
 
-    def _unpack(self, chunk: TrajectoryChunk) -> dict[str, np.ndarray]:
-        out = {f: unpack(getattr(chunk, f), f) for f in _FIELDS}
-        T = len(out["obs"])
-        for f in ("qpos", "qvel"):
-            if out[f].size == 0:
-                out[f] = np.zeros((T, 0), np.float64)
-        if out["sim_time"].size == 0:
-            out["sim_time"] = np.zeros(T, np.float64)
-        if out["action"].size == 0 and T:
-            raise PoolError("chunk has no actions")
-        if self._data is not None:
-            for f in ("obs", "action", "qpos", "qvel"):
-                if out[f].shape[1:] != self._data[f].shape[2:]:
-                    raise PoolError(f"chunk {f} has per-step shape {list(out[f].shape[1:])}, this pool "
-                                    f"holds {list(self._data[f].shape[2:])}")
-        return out
-
-    @staticmethod
-    def _reset_seeds(chunk: TrajectoryChunk, arrays: dict[str, np.ndarray], source_id: str) -> np.ndarray | None:
-        """The chunk's per-step reset seeds [T] where its segments are to be re-simulated (it
-        carries them and no physics state); None otherwise."""
-        seeds = unpack(chunk.reset_seed, "reset_seed")
-        if seeds.size == 0 or arrays["qpos"].size:
-            return None
-        if seeds.dtype.kind not in "iu" or seeds.shape != (len(arrays["obs"]),):
-            raise PoolError(f"chunk from {source_id}: reset_seed is {seeds.dtype} {list(seeds.shape)}, expected "
-                            f"[{len(arrays['obs'])}] integers (one per step)")
-        return seeds
+    def _check_shapes(self, arrays: dict[str, np.ndarray]) -> None:
+        if self._data is None:
+            return
+        for f in ("obs", "action", "qpos", "qvel"):
+            if arrays[f].shape[1:] != self._data[f].shape[2:]:
+                raise PoolError(f"chunk {f} has per-step shape {list(arrays[f].shape[1:])}, this pool "
+                                f"holds {list(self._data[f].shape[2:])}")
 
     def _extend(self, key, incarnation, env_index, episode_id, first_step, last_step, arrays, ends,
                 seed: int | None) -> int:
@@ -279,7 +257,7 @@ class SegmentPool:
         seg = Segment(source_id=self._source[slot], env_index=int(self._env_index[slot]),
                       episode_id=int(self._episode_id[slot]), start_step=int(self._start_step[slot]),
                       reset_seed=int(self._seed[slot]))
-        for f in _FIELDS:
+        for f in SEGMENT_FIELDS:
             pack(self._data[f][slot], getattr(seg, f))
         if self._prefix[slot] is not None:
             pack(self._prefix[slot], seg.prefix_action)

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pbrl.log.reader import LogReader
+from pbrl.bus import topics as T
 from pbrl.bus.schema import encode
-from offline.reward import read_labels
+from pbrl.log.labels import read_labels
+from pbrl.log.reader import LogReader
 from reward_service.store import LABEL, QUERY, StateStore
 
 
@@ -25,7 +26,7 @@ def seed_state_from_log(log_path: str, state_dir: str | Path) -> int:
             return 0
         logged = read_labels(log_path)
         with LogReader(log_path) as log:
-            env_steps = sum(m.msg.obs.shape[0] for m in log.messages(["traj/*"]))
+            env_steps = sum(m.msg.obs.shape[0] for m in log.messages([T.TRAJ_ALL]))
         if logged.online is not None:
             store.save_model(encode(logged.online.to_snapshot()))
         store.save_env_steps(env_steps)

@@ -40,11 +40,13 @@ from reward_service.config import RewardServiceConfig
 from reward_service.pool import PoolError, SegmentPool
 from reward_service.queries import LabelBudget, QueryBook
 from reward_service.store import StateStore
+from reward_service import fit_methods
+from reward_service.fit_methods.rime import WarmStartData
+from reward_service.fit_methods.surf import UnlabelledSegments
 from reward_service.training import (
     BackgroundFit,
     FitResult,
     LabelSet,
-    WarmStartData,
     preference_probs,
     segment_inputs,
 )
@@ -341,22 +343,21 @@ class RewardService:
             env_reward = steps["env_reward"].astype(np.float64)
         else:
             recent, env_reward = self.labels.steps()
-        unlabelled, unlabelled_return = self._unlabelled_segments()
-        warm = self._warm_start_data(template) if self.model is None else None
+        given = {"surf": self._unlabelled_segments(),
+                 "rime_warm_start": self._warm_start_data(template) if self.model is None else None}
         seed = int(self.rng.integers(2**62))
         self.fitted_upto = len(self.labels)
-        self.fitting.start(template, data, recent, env_reward, seed, self.fitted_upto,
-                           unlabelled, unlabelled_return, warm)
+        self.fitting.start(template, data, recent, env_reward, seed, self.fitted_upto, given)
 
-    def _unlabelled_segments(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def _unlabelled_segments(self) -> UnlabelledSegments | None:
         """SURF's unlabelled segments: up to ``surf_segments`` pool segments as net inputs [U, H, D]
-        and their env returns [U] (the pseudo-labels' audit); (None, None) with SURF off."""
+        and their env returns [U] (the pseudo-labels' audit); None with SURF off."""
         cfg = self.cfg
         if not (cfg.surf and cfg.surf_ratio) or len(self.pool) < 2:
-            return None, None
+            return None
         sids = self.pool.sample_sids(cfg.surf_segments, self.rng)
         inputs = segment_inputs(self.pool.arrays(sids, "obs"), self.pool.arrays(sids, "action"), cfg.state_only)
-        return inputs, self.pool.arrays(sids, "env_reward").astype(np.float64).sum(1)
+        return UnlabelledSegments(inputs, self.pool.arrays(sids, "env_reward").astype(np.float64).sum(1))
 
     def _warm_start_data(self, template: RewardEnsemble) -> WarmStartData | None:
         """RIME's warm start before the first fit: ``norm_samples`` pooled steps (inputs and states)
@@ -383,9 +384,9 @@ class RewardService:
         log.info("model v%d: %d labels, %d epochs in %.2f s, held-out accuracy %.3f, env agreement %.3f",
                  net.version, refit.labels_seen, result.epochs, result.seconds, result.heldout_accuracy,
                  refit.env_agreement)
-        if result.warm_start is not None:
+        if (warmed := result.method_metrics.get("rime_warm_start")) is not None:
             log.info("RIME warm start: %d steps, correlation with the state-entropy reward %.3f",
-                     result.warm_start.steps, result.warm_start.correlation)
+                     warmed.steps, warmed.correlation)
         self.publish_metrics()
         return True
 
@@ -500,15 +501,7 @@ class RewardService:
             "train_seconds": fit_.seconds if fit_ else 0.0,
             "train_best_epoch": fit_.best_epoch if fit_ else 0,
             "early_stopping_labels": fit_.early_stopping_labels if fit_ else 0,
-            "surf_pseudo_labels": fit_.pseudo_labels if fit_ else 0,
-            "surf_unlabelled_pairs": fit_.pseudo_pairs if fit_ else 0,
-            "surf_pseudo_label_env_agreement": fit_.pseudo_label_agreement if fit_ else math.nan,
-            "rime_trusted": fit_.rime_trusted if fit_ else 0,
-            "rime_flipped": fit_.rime_flipped if fit_ else 0,
-            "rime_dropped": fit_.rime_dropped if fit_ else 0,
-            "rime_flips_right": fit_.rime_flips_right if fit_ else math.nan,
-            "rime_warm_start_correlation": (fit_.warm_start.correlation if fit_ and fit_.warm_start
-                                            else math.nan),
+            **fit_methods.published(fit_),
             "pool_segments": len(self.pool),
             **self.pool.stats,
             "env_steps": self.env_steps,

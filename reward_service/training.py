@@ -4,10 +4,10 @@
 
 optionally under the random-answer error model P = (1 - ε) P̂ + ε/2. Labels y are P[σ⁰ ≻ σ¹]:
 1, 0 or 0.5 for a tie. With ``model: transformer`` (offline refits) R_k is member k's Preference
-Transformer score S(σ) (pbrl.nets.preference_transformer); all below applies to it but RIME's warm
-start. Each member trains on its own bootstrap resample of the training labels (or all of them) in
-its own minibatch order; held-out labels are never trained on, and never choose
-anything: with early stopping a fixed share of the *training* labels (``early_stopping_fraction``,
+Transformer score S(σ) (pbrl.nets.preference_transformer); all below applies to it (and every fit
+method but RIME's warm start). Each member trains on its own bootstrap resample of the training
+labels (or all of them) in its own minibatch order; held-out labels are never trained on, and never
+choose anything: with early stopping a fixed share of the *training* labels (``early_stopping_fraction``,
 chosen by query id) picks the epoch instead of being trained on, and the held-out accuracy reported
 is of the untouched held-out set.
 
@@ -16,30 +16,9 @@ replaced by random sub-segments of one drawn length H' ∈ [crop_min, crop_max],
 offsets from σ⁰ and σ¹, with the pair's label; R_k of a crop is the sum over its H' steps.
 Held-out (and train) accuracy is always measured on the full segments.
 
-SURF (Park et al. 2022; ``surf``): with each minibatch of b labelled pairs, ``surf_ratio``·b fresh
-pairs of unlabelled pool segments are drawn; a pair whose ensemble-mean prediction p̄ (plain BT, no
-error model) is confident, max(p̄, 1 − p̄) > ``surf_tau``, gets the hard pseudo-label [p̄ > ½] and
-adds ``surf_weight`` × its BT loss (on crops of it when cropping is on; the label comes from the
-full segments), averaged over all the drawn pairs as SURF's 1/(μB) does. The env reward of the
-pseudo-labelled segments is an audit only (FitResult.pseudo_label_agreement), never a signal.
-
-RIME (Cheng et al. 2024; ``rime``): at the start of each epoch every training label's
-KL(ỹ ‖ P̄) against the ensemble-mean prediction P̄ (plain BT) is computed; labels under
-τ_lower = −ln ρ + α ρ + min(β_t s_KL, 3) are trusted, labels over τ_upper (not ties) are trained
-flipped, the rest sit the epoch out. As in the paper's code: ρ, the bound on the clean loss, is an
-exponential average (rate 0.1, from 0) of the largest trusted KL of the epochs before, so the first
-epoch trusts everything, and nothing is flipped in the first tenth of the epochs (before the net
-has seen the labels, its confidence says nothing about them); s_KL is the variance of the previous epoch's trusted KL values (the std of
-all of them, the paper's wording, left τ_lower too loose to drop most wrong labels: see
-tests/test_reward_methods.py); β_t falls linearly from ``rime_beta_max`` at the first epoch to
-``rime_beta_min`` at the last epoch of the fit (the paper's code decays it over its first 60
-reward-update epochs of a run; the service refits from scratch, so each fit is one such run).
-RIME's warm start (:func:`warm_start`, ``rime_warm_start_steps``) regresses the ensemble on the
-normalised k-NN state-entropy reward of pooled steps (pbrl.nets.state_entropy, the learner's PEBBLE
-reward) when the first preference fit is due; that fit fine-tunes the warm-started net whatever
-``retrain`` says. Later fits follow ``retrain``: with "finetune" the whole chain descends from the
-warm start, with "scratch" (the default) only the first fit does, which is the move from
-pre-training to preference training the warm start is for.
+What a method such as SURF or RIME adds to the fit (labels and weights per epoch, a term per
+minibatch, a step before the fit, its metrics) is a reward-fit method of
+reward_service/fit_methods/, one file each; :func:`fit` runs those the config turns on.
 """
 
 from __future__ import annotations
@@ -51,33 +30,21 @@ import queue
 import threading
 import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from pbrl import devices
-from pbrl.nets.preference_transformer import PreferenceTransformerEnsemble
-from pbrl.nets.reward import RewardEnsemble, flat_inputs
+from pbrl.nets.reward import RewardEnsemble
+from pbrl.nets.reward_models import RewardModel, flat_inputs
 from pbrl.bus.schema import PreferenceQuery, unpack
-from pbrl.nets.state_entropy import StateEntropyReward
-from reward_service.config import RewardServiceConfig
+from reward_service import fit_methods
+from reward_service.fit_methods import Minibatch, TrainingLabels
 
-
-RewardModel = RewardEnsemble | PreferenceTransformerEnsemble   # what fit() trains (cfg.model)
-
-
-def build_reward_model(cfg: RewardServiceConfig, obs_dim: int, act_dim: int, segment_length: int,
-                       generator: torch.Generator | None = None) -> RewardModel:
-    """A freshly initialised model as ``cfg.model`` names it: the MLP ensemble (ensemble_size
-    members of hidden_sizes) or the Preference Transformer ensemble (ensemble_size members of the
-    transformer_* sizes, for segments of up to ``segment_length`` steps)."""
-    if cfg.model == "transformer":
-        return PreferenceTransformerEnsemble(obs_dim, act_dim, cfg.ensemble_size, cfg.transformer_embed_dim,
-                                             cfg.transformer_layers, cfg.transformer_heads, segment_length,
-                                             cfg.state_only, generator=generator)
-    return RewardEnsemble(obs_dim, act_dim, cfg.ensemble_size, cfg.hidden_sizes, cfg.state_only,
-                          generator=generator)
+if TYPE_CHECKING:   # the config composes the fit methods' settings, whose files import this one
+    from reward_service.config import RewardServiceConfig
 
 
 @dataclass
@@ -173,20 +140,6 @@ class LabelSet:
         return inputs.reshape(-1, inputs.shape[-1]), np.concatenate([rewards[:, 0], rewards[:, 1]]).reshape(-1)
 
 
-# RIME's label status per row of PairData (FitResult.rime_status)
-NOT_TRAINED, TRUSTED, FLIPPED, DROPPED = -1, 0, 1, 2
-
-
-@dataclass
-class WarmStart:
-    """RIME's warm start: gradient steps, final mean squared error, and the Pearson correlation of
-    the ensemble-mean prediction with the normalised intrinsic reward on the steps it regressed."""
-
-    steps: int
-    loss: float
-    correlation: float
-
-
 @dataclass
 class FitResult:
     model: RewardModel
@@ -198,16 +151,12 @@ class FitResult:
     seconds: float
     best_epoch: int = 0                   # the epoch whose weights were kept (early stopping), else the last
     early_stopping_labels: int = 0        # training labels that chose the epoch instead of training
-    pseudo_labels: int = 0                # SURF: pseudo-labelled pairs trained on, over all epochs
-    pseudo_pairs: int = 0                 # SURF: unlabelled pairs drawn, over all epochs
-    pseudo_label_agreement: float = math.nan  # SURF audit: share of the pseudo-labels that the env
-                                          # returns agree with (pairs of unequal env return)
-    rime_trusted: int = 0                 # RIME: labels of the kept epoch's selection ...
-    rime_flipped: int = 0
-    rime_dropped: int = 0
-    rime_flips_right: float = math.nan    # RIME audit: flipped labels that now agree with the env returns
-    rime_status: np.ndarray | None = None  # RIME: [N] per row of the data: NOT_TRAINED/TRUSTED/FLIPPED/DROPPED
-    warm_start: WarmStart | None = None
+    method_metrics: dict[str, Any] = field(default_factory=dict)  # each fit method's that ran, by name
+
+    def metrics_of(self, method: str) -> Any:
+        """The metrics of the fit method named ``method``: its defaults where it did not run."""
+        got = self.method_metrics.get(method)
+        return got if got is not None else fit_methods.registered()[method].Metrics()
 
 
 def draw_crops(n: int, horizon: int, crop_min: int, crop_max: int,
@@ -282,7 +231,7 @@ def _evaluate(model: RewardModel, left, right, y, error_rate: float) -> tuple[fl
     """(accuracy of the ensemble-mean preference on non-tie labels, mean loss)."""
     if len(y) == 0:
         return float("nan"), float("nan")
-    logits = _ensemble_logits(model, left, right)
+    logits = ensemble_logits(model, left, right)
     with torch.no_grad():
         loss = preference_loss(logits, y.expand_as(logits), error_rate).mean().item()
         p = preference_probs(logits, error_rate).mean(0)
@@ -292,7 +241,7 @@ def _evaluate(model: RewardModel, left, right, y, error_rate: float) -> tuple[fl
     return ((p[decided] > 0.5) == (y[decided] > 0.5)).float().mean().item(), loss
 
 
-def _ensemble_logits(model: RewardModel, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+def ensemble_logits(model: RewardModel, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
     """R_k(left) - R_k(right) [K, n] of full segments, in blocks of 256 pairs, without gradients."""
     with torch.no_grad():
         if len(left) == 0:
@@ -301,116 +250,8 @@ def _ensemble_logits(model: RewardModel, left: torch.Tensor, right: torch.Tensor
                           for i in range(0, len(left), 256)], dim=1)
 
 
-def pseudo_labels(model: RewardModel, left: torch.Tensor, right: torch.Tensor,
-                  tau: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """SURF's pseudo-labels of unlabelled pairs left/right [m, H, D]: (y [m], 1.0 where the
-    ensemble-mean p̄ = mean_k sigmoid(R_k(left) - R_k(right)) is over ½, else 0.0; the confidence
-    max(p̄, 1 - p̄) [m]; used [m] bool, confidence > tau)."""
-    p = torch.sigmoid(_ensemble_logits(model, left, right)).mean(0)
-    confidence = torch.maximum(p, 1 - p)
-    return (p > 0.5).to(torch.float32), confidence, confidence > tau
-
-
-def label_kl(y: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """KL(ỹ ‖ p) between Bernoulli labels ỹ = y (0, 1 or ½) and predictions p, elementwise."""
-    p = p.clamp(1e-7, 1 - 1e-7)
-
-    def term(a, b):  # a ln(a / b), with 0 ln 0 = 0
-        return torch.where(a > 0, a * torch.log(a.clamp_min(1e-12) / b), torch.zeros_like(a))
-
-    return term(y, p) + term(1 - y, 1 - p)
-
-
-class _Surf:
-    """SURF's pseudo-labelled pairs of unlabelled segments, drawn afresh with every minibatch."""
-
-    def __init__(self, cfg: RewardServiceConfig, segments: np.ndarray, returns: np.ndarray | None,
-                 rng: np.random.Generator, device: torch.device | None = None):
-        self.cfg = cfg
-        self.x = torch.from_numpy(np.ascontiguousarray(segments, np.float32)).to(device)
-        self.returns = None if returns is None else np.asarray(returns, np.float64)
-        # its own stream, so that the labelled minibatches and crops are drawn as without SURF
-        self.rng = rng.spawn(1)[0]
-        self.drawn = self.used = self.audited = self.agreed = 0
-
-    def loss(self, net: RewardModel, labelled: int) -> torch.Tensor | None:
-        """surf_weight × the BT loss of surf_ratio·``labelled`` fresh pairs' confident pseudo-labels
-        (summed over members, averaged over every drawn pair); None when none is confident."""
-        cfg, n = self.cfg, len(self.x)
-        m = cfg.surf_ratio * labelled
-        a = self.rng.integers(0, n, m)
-        b = (a + self.rng.integers(1, n, m)) % n           # two distinct segments
-        on = self.x.device
-        left, right = self.x[torch.from_numpy(a).to(on)], self.x[torch.from_numpy(b).to(on)]
-        y, _, used = pseudo_labels(net, left, right, cfg.surf_tau)
-        self.drawn += m
-        k = int(used.sum())
-        if not k:
-            return None
-        self.used += k
-        keep = used.cpu().numpy()
-        if self.returns is not None:                         # the audit: never a training signal
-            ra, rb = self.returns[a[keep]], self.returns[b[keep]]
-            decided = ra != rb
-            self.audited += int(decided.sum())
-            self.agreed += int(((y.cpu().numpy()[keep] > 0.5) == (ra > rb))[decided].sum())
-        left, right, y = left[used], right[used], y[used]
-        if cfg.crop_max:
-            crops = draw_crops(k, left.shape[1], cfg.crop_min, cfg.crop_max, self.rng)
-            logits = preference_logits(net, *crop_pairs(left, right, *crops))
-        else:
-            logits = preference_logits(net, left, right)
-        per = preference_loss(logits, y.expand_as(logits), cfg.error_model_rate)
-        return cfg.surf_weight * (per.sum(1) / m).sum()
-
-    @property
-    def agreement(self) -> float:
-        return self.agreed / self.audited if self.audited else math.nan
-
-
-class _Rime:
-    """RIME's selection of one fit's training labels, epoch by epoch (see the module docstring)."""
-
-    RATE = 0.1          # the paper's code: RunningMeanStd(mode="fixed", lr=0.1) of the trusted KL's max
-    MAX_SPREAD = 3.0    # the paper's code: β_t·s_KL is capped at 3
-
-    def __init__(self, cfg: RewardServiceConfig):
-        self.cfg = cfg
-        self.rho = 0.0          # the running bound on the clean (trusted) KL: from 0, so epoch 1 trusts all
-        self.spread = 0.0       # s_KL: the variance of the previous epoch's trusted KL values
-        self.lower = math.inf
-
-    def beta(self, epoch: int) -> float:
-        c = self.cfg
-        if c.epochs <= 1:
-            return c.rime_beta_max
-        return c.rime_beta_max - (c.rime_beta_max - c.rime_beta_min) * (epoch - 1) / (c.epochs - 1)
-
-    def select(self, net: RewardModel, left, right, y: torch.Tensor, epoch: int) -> np.ndarray:
-        """TRUSTED / FLIPPED / DROPPED [n] for labels y [n] of pairs left/right under ``net``."""
-        c = self.cfg
-        kl = label_kl(y, torch.sigmoid(_ensemble_logits(net, left, right)).mean(0))
-        self.lower = (-math.log(max(self.rho, 1e-8)) + c.rime_alpha * self.rho
-                      + min(self.beta(epoch) * self.spread, self.MAX_SPREAD))
-        # the first tenth of the epochs trains on every label as given: before the net has seen the
-        # labels its confidence says nothing about them (a warm-started net is confident about the
-        # state-entropy reward, and flipping by it inverted the learned reward)
-        warming = epoch <= max(1, c.epochs // 10)
-        flip = (kl > c.rime_tau_upper) & (y != 0.5) & (not warming)
-        trust = (kl < self.lower) & ~flip
-        status = np.full(len(y), DROPPED, np.int8)
-        status[trust.cpu().numpy()] = TRUSTED
-        status[flip.cpu().numpy()] = FLIPPED
-        if trust.any():
-            trusted = kl[trust]
-            self.rho += (trusted.max().item() - self.rho) * self.RATE
-            self.spread = trusted.var(unbiased=False).item()
-        return status
-
-
 def fit(model: RewardModel, data: PairData, cfg: RewardServiceConfig, rng: np.random.Generator,
-        unlabelled: np.ndarray | None = None, unlabelled_return: np.ndarray | None = None,
-        warm: WarmStartData | None = None) -> FitResult:
+        given: dict[str, Any] | None = None) -> FitResult:
     """Train on ``data`` and return the fitted model (a new object; ``model`` is not changed).
 
     With ``cfg.retrain == "scratch"`` the result is a freshly initialised ensemble of the same
@@ -418,21 +259,16 @@ def fit(model: RewardModel, data: PairData, cfg: RewardServiceConfig, rng: np.ra
     ``model``. Early stopping (``early_stopping_patience``) keeps the epoch with the best accuracy on
     :func:`early_stopping_split`'s share of the training labels, which are then not trained on; the
     held-out labels are only ever evaluated. With ``cfg.crop_max`` each minibatch trains on fresh
-    random crops (:func:`draw_crops`, from ``rng``); ``train_loss`` is then the loss on the crops, the
-    accuracies are on full segments. ``unlabelled`` [U, H, D] (net inputs of pool segments) feeds
-    SURF (``cfg.surf``; ``train_loss`` leaves its term out), ``unlabelled_return`` [U] (their env
-    returns) only its audit; RIME (``cfg.rime``) selects the labels of each epoch. With ``warm``
-    the model is first warm-started (:func:`warm_start`, not counted in ``seconds``) and the fit
-    fine-tunes the result, whatever ``retrain`` says.
+    random crops (:func:`draw_crops`, from ``rng``); ``train_loss`` is then the loss on the crops
+    (without the fit methods' terms), the accuracies are on full segments. The fit methods the
+    config turns on (reward_service.fit_methods) run their hooks; ``given`` hands them what they
+    need by name (e.g. SURF's unlabelled segments); a method's step before the fit (RIME's warm
+    start) is not counted in ``seconds``, and the fit fine-tunes the model it returns whatever
+    ``retrain`` says.
 
     The fit runs on ``cfg.device`` (pbrl.devices: auto is CUDA where torch sees it): the labelled
     pairs go there once, and the fitted model is left there."""
     device = devices.resolve(cfg.device, "reward_service.device")
-    warmed = None
-    if warm is not None:
-        model, warmed = warm_start(model, warm, cfg, rng)
-        cfg = dataclasses.replace(cfg, retrain="finetune")
-    started = time.perf_counter()
     train = np.flatnonzero(~data.heldout)
     held = np.flatnonzero(data.heldout)
     if len(train) == 0:
@@ -444,9 +280,13 @@ def fit(model: RewardModel, data: PairData, cfg: RewardServiceConfig, rng: np.ra
     left = torch.from_numpy(data.left).to(device)
     right = torch.from_numpy(data.right).to(device)
     y = torch.from_numpy(data.y.astype(np.float32)).to(device)
-    tl, tr, ty = left[train], right[train], y[train]
-    sl, sr, sy = left[stop], right[stop], y[stop]
-    hl, hr, hy = left[held], right[held], y[held]
+    labels = TrainingLabels(data, train, left[train], right[train], y[train])
+    tl, tr, ty = labels.left, labels.right, labels.y
+    methods = fit_methods.build(cfg, labels, given or {}, rng)
+    for method in methods:
+        if (started_from := method.before_fit(model, rng)) is not None:
+            model, cfg = started_from, dataclasses.replace(cfg, retrain="finetune")
+    started = time.perf_counter()
 
     if cfg.retrain == "scratch":
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
@@ -457,87 +297,86 @@ def fit(model: RewardModel, data: PairData, cfg: RewardServiceConfig, rng: np.ra
     K, n = net.members, len(train)
     resample = rng.integers(0, n, (K, n)) if cfg.bootstrap else np.tile(np.arange(n), (K, 1))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    crop = cfg.crop_max > 0
-    surf = None
-    if cfg.surf and cfg.surf_ratio and unlabelled is not None and len(unlabelled) >= 2:
-        surf = _Surf(cfg, unlabelled, unlabelled_return, rng, device)
-    rime = _Rime(cfg) if cfg.rime else None
-    target, weight, status = ty, None, None
-
-    best = (-math.inf, math.inf)
-    best_state = best_status = None
-    best_epoch = since_best = 0
+    early = (_EarlyStopping(cfg, left[stop], right[stop], y[stop])
+             if cfg.early_stopping_patience and len(stop) else None)
     train_loss = float("nan")
     epoch = 0
     for epoch in range(1, cfg.epochs + 1):
-        if rime is not None:
-            status = rime.select(net, tl, tr, ty, epoch)
-            code = torch.from_numpy(status).to(device)
-            target = torch.where(code == FLIPPED, 1 - ty, ty)
-            weight = (code != DROPPED).to(torch.float32)
+        target, weight = ty, None
+        for method in methods:
+            target, weight = method.epoch_labels(net, epoch, target, weight)
         order = np.take_along_axis(resample, np.argsort(rng.random((K, n)), axis=1), axis=1)
-        order = torch.from_numpy(order).to(device)
-        total = torch.zeros((), dtype=torch.float64, device=device)   # read once an epoch: no sync per step
-        for start in range(0, n, cfg.minibatch_size):
-            idx = order[:, start:start + cfg.minibatch_size]
-            if crop:
-                logits = preference_logits(net, *_cropped(tl[idx], tr[idx], cfg, rng))  # [K, b]
-            else:
-                logits = preference_logits(net, tl[idx], tr[idx])        # [K, b]
-            per = preference_loss(logits, target[idx], cfg.error_model_rate)
-            if weight is None:
-                loss = per.mean(1).sum()
-            else:                                  # the epoch's kept labels only
-                w = weight[idx]
-                loss = ((per * w).sum(1) / w.sum(1).clamp_min(1.0)).sum()
-            total += loss.detach().to(torch.float64) * idx.shape[1]
-            if surf is not None and (extra := surf.loss(net, idx.shape[1])) is not None:
-                loss = loss + extra
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        train_loss = total.item() / (n * K)
-        if cfg.early_stopping_patience and len(stop):
-            acc, sloss = _evaluate(net, sl, sr, sy, cfg.error_model_rate)
-            score = (acc if not math.isnan(acc) else -math.inf, sloss)
-            if score[0] > best[0] or (score[0] == best[0] and score[1] < best[1]):
-                best, best_state, best_epoch, best_status = score, copy.deepcopy(net.state_dict()), epoch, status
-                since_best = 0
-            else:
-                since_best += 1
-                if since_best >= cfg.early_stopping_patience:
-                    break
-    if best_state is not None:
-        net.load_state_dict(best_state)
-        status = best_status
-    else:
-        best_epoch = epoch
+        train_loss = _train_epoch(net, opt, labels, torch.from_numpy(order).to(device), target, weight,
+                                  methods, cfg, rng)
+        if early is None or early.improved(net, epoch):
+            for method in methods:
+                method.keep_epoch()
+        elif early.exhausted:
+            break
+    best_epoch = epoch
+    if early is not None and early.state is not None:
+        net.load_state_dict(early.state)
+        best_epoch = early.epoch
     train_acc, _ = _evaluate(net, tl, tr, ty, cfg.error_model_rate)
-    held_acc, held_loss = _evaluate(net, hl, hr, hy, cfg.error_model_rate)
+    held_acc, held_loss = _evaluate(net, left[held], right[held], y[held], cfg.error_model_rate)
     net.num_labels = len(data)
     net.heldout_accuracy = held_acc
-    result = FitResult(net, epoch, train_loss, train_acc, held_acc, held_loss, time.perf_counter() - started,
-                       best_epoch=best_epoch, early_stopping_labels=len(stop), warm_start=warmed)
-    if surf is not None:
-        result.pseudo_labels, result.pseudo_pairs = surf.used, surf.drawn
-        result.pseudo_label_agreement = surf.agreement
-    if status is not None:
-        _rime_result(result, data, train, status)
-    return result
+    return FitResult(net, epoch, train_loss, train_acc, held_acc, held_loss, time.perf_counter() - started,
+                     best_epoch=best_epoch, early_stopping_labels=len(stop),
+                     method_metrics={m.name: m.metrics() for m in methods})
 
 
-def _rime_result(result: FitResult, data: PairData, train: np.ndarray, status: np.ndarray) -> None:
-    """RIME's counts of the kept epoch's selection, and the audit of its flips (env returns)."""
-    result.rime_status = np.full(len(data), NOT_TRAINED, np.int8)
-    result.rime_status[train] = status
-    result.rime_trusted = int((status == TRUSTED).sum())
-    result.rime_flipped = int((status == FLIPPED).sum())
-    result.rime_dropped = int((status == DROPPED).sum())
-    if data.env_return is not None:
-        flipped = train[status == FLIPPED]
-        ret = np.asarray(data.env_return, np.float64)[flipped]
-        now = 1.0 - data.y[flipped]                 # the label trained on
-        result.rime_flips_right = float(((ret[:, 0] > ret[:, 1]) == (now > 0.5))[ret[:, 0] != ret[:, 1]].sum())
+def _train_epoch(net: RewardModel, opt: torch.optim.Optimizer, labels: TrainingLabels, order: torch.Tensor,
+                 target: torch.Tensor, weight: torch.Tensor | None, methods: list, cfg: RewardServiceConfig,
+                 rng: np.random.Generator) -> float:
+    """One pass over the training labels in ``order`` [K, n] (row k: member k's), minibatch by
+    minibatch, on ``target`` (weighted by ``weight``) plus the methods' terms; the mean BT loss."""
+    K, n = order.shape
+    total = torch.zeros((), dtype=torch.float64, device=order.device)   # read once an epoch: no sync per step
+    for start in range(0, n, cfg.minibatch_size):
+        idx = order[:, start:start + cfg.minibatch_size]
+        left, right = labels.left[idx], labels.right[idx]
+        pairs = _cropped(left, right, cfg, rng) if cfg.crop_max else (left, right, None)
+        logits = preference_logits(net, *pairs)        # [K, b]
+        per = preference_loss(logits, target[idx], cfg.error_model_rate)
+        if weight is None:
+            loss = per.mean(1).sum()
+        else:
+            w = weight[idx]
+            loss = ((per * w).sum(1) / w.sum(1).clamp_min(1.0)).sum()
+        total += loss.detach().to(torch.float64) * idx.shape[1]
+        batch = Minibatch(idx, *pairs, logits)
+        for method in methods:
+            if (extra := method.minibatch_loss(net, batch)) is not None:
+                loss = loss + extra
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return total.item() / (n * K)
+
+
+class _EarlyStopping:
+    """The epoch of the best accuracy (then loss) on the early-stopping labels, its weights, and
+    whether ``early_stopping_patience`` epochs have passed without a better one."""
+
+    def __init__(self, cfg: RewardServiceConfig, left: torch.Tensor, right: torch.Tensor, y: torch.Tensor):
+        self.patience, self.error_rate = cfg.early_stopping_patience, cfg.error_model_rate
+        self.left, self.right, self.y = left, right, y
+        self.best, self.state, self.epoch, self.since = (-math.inf, math.inf), None, 0, 0
+
+    def improved(self, net: RewardModel, epoch: int) -> bool:
+        """Whether ``net`` after ``epoch`` is the best yet (its weights are then kept)."""
+        acc, loss = _evaluate(net, self.left, self.right, self.y, self.error_rate)
+        score = (acc if not math.isnan(acc) else -math.inf, loss)
+        if score[0] > self.best[0] or (score[0] == self.best[0] and score[1] < self.best[1]):
+            self.best, self.state, self.epoch, self.since = score, copy.deepcopy(net.state_dict()), epoch, 0
+            return True
+        self.since += 1
+        return False
+
+    @property
+    def exhausted(self) -> bool:
+        return self.since >= self.patience
 
 
 def _cropped(left: torch.Tensor, right: torch.Tensor, cfg: RewardServiceConfig, rng: np.random.Generator):
@@ -572,53 +411,6 @@ def agreement(predicted: np.ndarray, env_reward: np.ndarray) -> float:
     return float(np.corrcoef(predicted, env_reward)[0, 1])
 
 
-WARM_START_BATCH = 1024   # steps per gradient step of the warm start (RIME's SAC batch on DMC)
-
-
-@dataclass
-class WarmStartData:
-    """What a warm start regresses on: net inputs [S, D] of pooled steps, their states [S, obs_dim]
-    and reference states [R, obs_dim] (other pooled steps) for the k-NN distances."""
-
-    inputs: np.ndarray
-    states: np.ndarray
-    refs: np.ndarray
-
-
-def intrinsic_reward(states: np.ndarray, refs: np.ndarray, k: int) -> np.ndarray:
-    """The normalised state-entropy reward of ``states`` [S, obs_dim] among ``refs`` [R, obs_dim]:
-    PEBBLE's r_int = log(1 + ‖s − s_k‖) divided by its std (pbrl.nets.state_entropy, the learner's), less
-    its mean over ``states``."""
-    r = StateEntropyReward(k)(torch.as_tensor(states, dtype=torch.float32).reshape(len(states), -1),
-                              torch.as_tensor(refs, dtype=torch.float32).reshape(len(refs), -1))
-    return (r - r.mean()).numpy()
-
-
-def warm_start(model: RewardEnsemble, data: WarmStartData, cfg: RewardServiceConfig,
-               rng: np.random.Generator) -> tuple[RewardEnsemble, WarmStart]:
-    """RIME's warm start: a copy of ``model``, its input normaliser set from ``data.inputs``, each
-    member's raw r̂ regressed (mean squared error, Adam at ``cfg.lr``) on :func:`intrinsic_reward`
-    for ``cfg.rime_warm_start_steps`` steps of WARM_START_BATCH random steps (a draw per member)."""
-    target = intrinsic_reward(data.states, data.refs, cfg.rime_warm_start_k).astype(np.float32)
-    device = devices.resolve(cfg.device, "reward_service.device")
-    x = torch.from_numpy(np.ascontiguousarray(data.inputs, np.float32)).to(device)
-    t = torch.from_numpy(target).to(device)
-    net = copy.deepcopy(model).to(device)
-    net.set_input_normaliser(x)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    size = min(WARM_START_BATCH, len(x))
-    for _ in range(cfg.rime_warm_start_steps):
-        idx = torch.from_numpy(rng.integers(0, len(x), (net.members, size))).to(device)
-        loss = ((net.raw(x[idx]) - t[idx]) ** 2).mean(1).sum()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        predicted = net.raw(x)
-    mse = ((predicted - t) ** 2).mean().item()
-    return net, WarmStart(cfg.rime_warm_start_steps, mse, agreement(predicted.mean(0).cpu().numpy(), target))
-
-
 @dataclass
 class Refit:
     """A finished background fit: the fit, the agreement of its r̂ with the env reward on recent
@@ -645,25 +437,20 @@ class BackgroundFit:
         return self._thread is not None
 
     def start(self, template: RewardEnsemble, data: PairData, recent_inputs: np.ndarray,
-              env_reward: np.ndarray, seed: int, labels_seen: int, unlabelled: np.ndarray | None = None,
-              unlabelled_return: np.ndarray | None = None, warm: WarmStartData | None = None) -> None:
+              env_reward: np.ndarray, seed: int, labels_seen: int, given: dict[str, Any] | None = None) -> None:
         """Fit ``template`` to ``data``, then normalise its output over ``recent_inputs`` [S, D]
-        and score it against their ``env_reward`` [S]. ``unlabelled`` (with ``unlabelled_return``)
-        are pool segments for SURF (:func:`fit`); with ``warm`` the template is first warm-started
-        (:func:`warm_start`) and the fit fine-tunes the result, whatever ``retrain`` says."""
+        and score it against their ``env_reward`` [S]. ``given``: what the fit methods are handed,
+        by name (:func:`fit`)."""
         if self.running:
             raise RuntimeError("a fit is already running: collect its result first")
         self._thread = threading.Thread(
-            target=self._fit, args=(template, data, recent_inputs, env_reward, seed, labels_seen,
-                                    unlabelled, unlabelled_return, warm),
+            target=self._fit, args=(template, data, recent_inputs, env_reward, seed, labels_seen, given),
             name="reward-fit", daemon=True)
         self._thread.start()
 
-    def _fit(self, template, data, recent_inputs, env_reward, seed, labels_seen, unlabelled,
-             unlabelled_return, warm) -> None:
+    def _fit(self, template, data, recent_inputs, env_reward, seed, labels_seen, given) -> None:
         try:
-            result = fit(template, data, self.cfg, np.random.default_rng(seed), unlabelled,
-                         unlabelled_return, warm)
+            result = fit(template, data, self.cfg, np.random.default_rng(seed), given)
             inputs = torch.from_numpy(recent_inputs).to(result.model.device)
             set_output_normaliser(result.model, inputs)
             with torch.no_grad():

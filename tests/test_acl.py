@@ -168,3 +168,24 @@ def test_certificates_name_their_role_and_id_and_keys_are_private(tmp_path):
         C.issue(tmp_path, "admin", "x")
     with pytest.raises(ConfigError, match="pbrl certs init"):
         C.issue(tmp_path / "empty", "actor", "a")
+
+
+def test_one_table_of_roles_gives_the_certificates_the_grants_and_the_supervised_processes(tmp_path):
+    from deploy.roles import ROLES as PROCESSES
+    from pbrl.bus.topics import EVERYTHING, TOPIC_SCHEMAS, match
+    from pbrl.roles import PROCESS_ROLES, ROLES
+    from pbrl.security import acl
+
+    assert set(PROCESSES) == set(PROCESS_ROLES) < set(ROLES)
+    C.init(tmp_path)
+    for role in ROLES:
+        C.issue(tmp_path, role, "p-1")
+        acl.grant(role)
+    with pytest.raises(ValueError, match="no grant"):
+        acl.grant("admin")
+    # every key a grant names is one of pbrl.bus.topics' keys (its own id filled in)
+    for role in ROLES:
+        g = acl.grant(role)
+        for key in (*g.put, *g.subscribe, *g.query, *g.serve):
+            filled = key.replace("{id}", "p-1").replace("$*", "x")
+            assert key == EVERYTHING or any(match(p, filled) for p in TOPIC_SCHEMAS), (role, key)

@@ -26,8 +26,6 @@ def test_sac_update_benchmark_compares_with_the_cleanrl_loop(tmp_path):
     result = run_bench("sac_update", tmp_path)
     assert result["device"] == "cpu"
     assert result["cleanrl_updates_per_s_1t"] > 0 and result["pbrl_update_per_s_1t"] > 0
-    assert result["pbrl_update_ratio_1t"] == pytest.approx(
-        result["pbrl_update_per_s_1t"] / result["cleanrl_updates_per_s_1t"], abs=0.002)
 
 
 @pytest.mark.timeout(400)

@@ -14,6 +14,7 @@ import pytest
 
 from pbrl.bus import schema as S
 from offline.import_labels import LabelImportError, import_labels, main
+from pbrl.log.labels import read_labels
 from pbrl.log.reader import LogError, LogReader, segments
 from pbrl.log.recorder import LogWriter
 from offline import reward as offline
@@ -161,7 +162,7 @@ def check_round_trip(truth: Truth, a, b, expected: list[int], annotator: str, be
         assert q.env_id == "Toy-v0"
         check_segment(truth, q.left, int(a[n]))
         check_segment(truth, q.right, int(b[n]))
-    read = offline.read_labels(str(truth.log))               # what `pbrl offline reward` takes
+    read = read_labels(str(truth.log))               # what `pbrl offline reward` takes
     assert len(read.choices) == len(a)
 
 
@@ -242,7 +243,7 @@ def test_reimporting_under_the_same_annotator_is_refused(truth, tmp_path):
         import_labels(f, truth.log)
     import_labels(f, truth.log, annotator="second")
     assert len(segments(truth.log)) == 3
-    assert len(offline.read_labels(str(truth.log)).choices) == 6
+    assert len(read_labels(str(truth.log)).choices) == 6
 
 
 def test_labels_of_another_segment_length_than_the_logs_queries_are_refused(truth, tmp_path):
@@ -433,7 +434,7 @@ def test_a_scripted_teacher_labels_random_pairs_of_the_logs_segments(truth):
         assert acks[qid].msg.accepted
         starts += [a, b]
     assert len(set(starts)) > 40                               # drawn across the log, not a few
-    assert len(offline.read_labels(str(truth.log)).choices) == 30
+    assert len(read_labels(str(truth.log)).choices) == 30
 
 
 def test_offline_label_refuses_a_second_run_under_one_annotator_and_too_long_segments(truth, capsys):

@@ -26,7 +26,8 @@ from pbrl.config import BusConfig, ConfigError
 
 from conftest import free_port, wait_for_port
 from labeler.config import LabelerConfig, page_notice, page_url
-from labeler.web import MAX_HANDLERS, SOCKET_TIMEOUT_S, page_tls, write_token_file
+from labeler.web.security import page_tls, write_token_file
+from labeler.web.server import MAX_HANDLERS, SOCKET_TIMEOUT_S
 from test_labeler_scripted import start_server, wait_output
 
 CHROMIUM = "/usr/bin/chromium"

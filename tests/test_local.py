@@ -167,6 +167,19 @@ def test_killed_roles_are_restarted_and_the_log_keeps_every_acked_label(procs, t
     assert len(incarnations) == 2
 
 
+def test_every_method_trains_a_policy_learner_and_an_unknown_algo_is_refused_by_name():
+    from deploy.local import LocalConfig
+    from deploy.methods import METHODS, algo_of, methods_training
+    from pbrl.algorithms import POLICY_LEARNERS, discrete_learners
+    from pbrl.config import ConfigError
+
+    assert all(algo_of(m) in POLICY_LEARNERS for m in METHODS)
+    assert methods_training(discrete_learners()) == ["prefppo"]
+    assert LocalConfig(method="prefppo").algo == "ppo"
+    with pytest.raises(ConfigError, match="local.algo 'dqn' must be sac or ppo"):
+        LocalConfig(algo="dqn")
+
+
 def test_local_refuses_bad_settings_by_name(procs, tmp_path):
     runs = tmp_path / "runs"
     p = procs.pbrl("local", "--runs-dir", str(runs), "--set", "learner.sac.bogus=1", name="bad1")

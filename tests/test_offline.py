@@ -255,7 +255,7 @@ def test_offline_label_then_compare_prints_a_row_per_method(logged_run, tmp_path
     import json
     import shutil
 
-    from offline.reward import read_labels
+    from pbrl.log.labels import read_labels
 
     run = tmp_path / "run"
     shutil.copytree(logged_run.parent, run)          # the session's run stays as it is

@@ -55,7 +55,7 @@ def _ipl_loss_module(cfg: OfflinePolicyConfig):
 
     spec = spec_for_env(envs.make("Pendulum-v1"), "sac", cfg.hidden)
     policy = build_policy(spec)
-    return offline._loss(cfg, spec, policy, torch.device("cpu")), policy
+    return offline.iql_loss(cfg, spec, policy, torch.device("cpu")), policy
 
 
 def test_ipl_implied_reward_and_its_bradley_terry_loss_match_a_plain_reference():
@@ -125,7 +125,8 @@ def test_ipl_update_losses_cover_labeled_segments_and_logged_transitions():
 
 def test_logged_pairs_are_the_accepted_labels_with_the_refits_held_out_split(logged_run):
     from pbrl.bus.schema import label_value
-    from offline.reward import read_labels, service_config
+    from offline.reward import service_config
+    from pbrl.log.labels import read_labels
     from reward_service.training import is_heldout
 
     pairs = offline.logged_pairs(str(logged_run))

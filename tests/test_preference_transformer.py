@@ -20,11 +20,12 @@ from learner.transitions import chunk_to_transitions
 from pbrl.config import ConfigError
 from pbrl.log.reader import LogReader
 from pbrl.nets.preference_transformer import SPEC_KIND, PreferenceTransformerEnsemble, episode_windows
-from pbrl.nets.reward import RewardEnsemble, model_from_snapshot
+from pbrl.nets.reward import RewardEnsemble
+from pbrl.nets.reward_models import build_reward_model, model_from_snapshot
 from pbrl.bus.schema import RewardModelSnapshot, decode, encode, unpack
 from reward_service.config import RewardServiceConfig
 from reward_service.service import check_online
-from reward_service.training import PairData, build_reward_model, fit
+from reward_service.training import PairData, fit
 
 torch.set_num_threads(1)   # small nets: threads only contend on a small CI machine
 

@@ -257,7 +257,7 @@ def _choose(name, pool, pair_probs=_disagree_about_segment_0, segment_features=_
 
 
 def test_every_acquisition_name_is_a_valid_setting():
-    for name in A.NAMES:
+    for name in A.names():
         assert RewardServiceConfig(acquisition=name).acquisition == name
 
 
@@ -280,7 +280,7 @@ def test_choose_the_combined_ones_and_batchbald_with_a_model_and_their_fallbacks
     for name in ("kcenter_disagreement", "kcenter_entropy"):
         chosen = _choose(name, _Pool(10), segment_features=by_segment, labelled_pairs=lambda limit: None)
         assert chosen.name == name and len(chosen.left) == 5
-        score = A.SCORES[A.COMBINED[name]]
+        score = {"kcenter_disagreement": A.disagreement, "kcenter_entropy": A.entropy}[name]
         np.testing.assert_allclose(chosen.scores, score(_disagree_about_segment_0(chosen.left, chosen.right)))
         blind = _choose(name, _Pool(10), pair_probs=None, segment_features=by_segment,
                         labelled_pairs=lambda limit: None)
@@ -290,6 +290,38 @@ def test_choose_the_combined_ones_and_batchbald_with_a_model_and_their_fallbacks
     assert chosen.scores[0] == pytest.approx(np.log(2) - A.binary_entropy(np.array(0.99)))
     assert (np.diff(chosen.scores) <= 1e-12).all()   # each gain at most the one before
     assert _choose("batchbald", _Pool(10), pair_probs=None).name == "uniform"
+
+
+def test_a_registered_selector_gets_what_it_uses_and_its_fallback_runs_without_a_model(monkeypatch):
+    monkeypatch.setattr(A, "ACQUISITIONS", dict(A.ACQUISITIONS))   # registrations end with the test
+    monkeypatch.setattr(A, "SCORES", dict(A.SCORES))
+    seen = []
+
+    @A.register("farthest_left", uses_features=True, without_model="kcenter")
+    def farthest_left(candidates, m, rng):   # the m candidates of the largest first feature
+        seen.append(candidates)
+        idx = np.argsort(-candidates.features[:, 0], kind="stable")[:m]
+        return idx, candidates.features[idx, 0]
+
+    features = np.arange(10.0)[:, None]
+    chosen = _choose("farthest_left", _Pool(10), segment_features=lambda sids: features[sids],
+                     labelled_pairs=lambda limit: None, m=2)
+    (got,) = seen
+    assert got.count == 40 and got.p.shape == (4, 40) and got.features.shape == (40, 2) and got.centers is None
+    assert chosen.name == "farthest_left" and list(chosen.left) == [9, 9]
+    blind = _choose("farthest_left", _Pool(10), pair_probs=None, segment_features=lambda sids: features[sids],
+                    labelled_pairs=lambda limit: None, m=2)
+    assert blind.name == "kcenter" and len(seen) == 1
+    assert "farthest_left" in A.names() and RewardServiceConfig(acquisition="farthest_left")
+
+    A.register_score("least_sure", tiebreak=A.entropy)(lambda p: -A.disagreement(p))
+    for seed in range(5):   # 0, 1 and 4 tie at no disagreement; by H(p̄): 0 (p̄ 0.5), then 4 (0.7), then 1
+        np.testing.assert_array_equal(A.select("least_sure", 2, np.random.default_rng(seed), p=P)[0], [0, 4])
+    with pytest.raises(ValueError, match="'bald' is already registered"):
+        A.register_score("bald")(A.bald)
+    with pytest.raises(ValueError, match="without_model='bald' must name a registered acquisition function "
+                                         "that does not use the model"):
+        A.register("needs_a_fallback", without_model="bald")(farthest_left)
 
 
 def test_choose_draws_near_on_policy_candidates_from_the_last_episodes():

@@ -24,7 +24,9 @@ from pbrl.nets.reward import LEAKY_SLOPE, RewardEnsemble
 from reward_service.config import RewardServiceConfig
 from reward_service.service import RewardService
 from reward_service.store import StateStore
-from reward_service.training import BackgroundFit, PairData, WarmStartData, fit
+from reward_service.fit_methods.rime import WarmStartData
+from reward_service.fit_methods.surf import UnlabelledSegments
+from reward_service.training import BackgroundFit, PairData, fit
 
 torch.set_num_threads(1)
 
@@ -197,10 +199,11 @@ def test_a_fit_with_every_option_runs_on_the_named_device(device):
     warm = WarmStartData(steps, steps[:, :5], rng.standard_normal((200, 5)).astype(np.float32))
     unlabelled = rng.standard_normal((40, 20, 6)).astype(np.float32)
     model = RewardEnsemble(5, 1, 3, [16, 16], generator=torch.Generator().manual_seed(0))
-    result = fit(model, data, cfg, rng, unlabelled, rng.standard_normal(40), warm)
+    result = fit(model, data, cfg, rng, {"surf": UnlabelledSegments(unlabelled, rng.standard_normal(40)),
+                                         "rime_warm_start": warm})
     assert result.model.device.type == devices.resolve(device).type
     assert np.isfinite(result.train_loss) and 0 <= result.heldout_accuracy <= 1
-    assert result.rime_status is not None and result.warm_start is not None
+    assert result.metrics_of("rime").status is not None and "rime_warm_start" in result.method_metrics
     snapshot = result.model.to_snapshot()
     assert RewardEnsemble.from_snapshot(snapshot).device.type == "cpu"
 

@@ -19,21 +19,10 @@ from pbrl.bus import schema as S
 from pbrl.config import ConfigError
 from pbrl.nets.reward import RewardEnsemble
 from reward_service.config import RewardServiceConfig
+from reward_service.fit_methods.rime import DROPPED, FLIPPED, NOT_TRAINED, TRUSTED, WarmStartData, warm_start
+from reward_service.fit_methods.surf import UnlabelledSegments, pseudo_labels
 from reward_service.pool import SegmentPool
-from reward_service.training import (
-    DROPPED,
-    FLIPPED,
-    NOT_TRAINED,
-    TRUSTED,
-    BackgroundFit,
-    PairData,
-    WarmStartData,
-    early_stopping_split,
-    fit,
-    is_heldout,
-    pseudo_labels,
-    warm_start,
-)
+from reward_service.training import BackgroundFit, PairData, early_stopping_split, fit, is_heldout
 
 torch.set_num_threads(1)
 
@@ -110,21 +99,24 @@ def test_pairs_below_tau_never_reach_the_loss_and_surf_leaves_the_labelled_draws
     # unlabelled segments that are all the same: every pair's p̄ is exactly ½, never confident
     same = np.repeat(iid_segments(1, rng), 50, axis=0)
     idle = fit(RewardEnsemble(OBS, ACT, 2, [8]), data, RewardServiceConfig(**cfg, surf=True),
-               np.random.default_rng(3), same, np.zeros(50))
-    assert idle.pseudo_labels == 0 and idle.pseudo_pairs == 6 * 4 * 40   # epochs × ratio × labels
+               np.random.default_rng(3), {"surf": UnlabelledSegments(same, np.zeros(50))})
+    surf = idle.metrics_of("surf")
+    assert surf.pseudo_labels == 0 and surf.pseudo_pairs == 6 * 4 * 40   # epochs × ratio × labels
     for a, b in zip(plain.model.parameters(), idle.model.parameters()):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     # distinct segments: confident pairs are pseudo-labelled and change the fit
     pool = iid_segments(500, rng)
     used = fit(RewardEnsemble(OBS, ACT, 2, [8]), data, RewardServiceConfig(**cfg, surf=True, surf_tau=0.9),
-               np.random.default_rng(3), pool, returns(pool, w))
-    assert 0 < used.pseudo_labels < used.pseudo_pairs == 6 * 4 * 40
-    assert used.pseudo_label_agreement > 0.6
+               np.random.default_rng(3), {"surf": UnlabelledSegments(pool, returns(pool, w))})
+    surf = used.metrics_of("surf")
+    assert 0 < surf.pseudo_labels < surf.pseudo_pairs == 6 * 4 * 40
+    assert surf.pseudo_label_agreement > 0.6
     assert not all(torch.equal(a, b) for a, b in zip(plain.model.parameters(), used.model.parameters()))
     # without unlabelled segments (or with surf_ratio 0) SURF is off
     none = fit(RewardEnsemble(OBS, ACT, 2, [8]), data, RewardServiceConfig(**cfg, surf=True, surf_ratio=0),
-               np.random.default_rng(3), pool, returns(pool, w))
-    assert none.pseudo_pairs == 0 and np.isnan(none.pseudo_label_agreement)
+               np.random.default_rng(3), {"surf": UnlabelledSegments(pool, returns(pool, w))})
+    surf = none.metrics_of("surf")
+    assert surf.pseudo_pairs == 0 and np.isnan(surf.pseudo_label_agreement)
 
 
 @pytest.mark.timeout(60)
@@ -147,9 +139,10 @@ def test_surf_improves_heldout_accuracy_at_20_labels_with_plenty_of_unlabelled_s
         for surf in (False, True):
             cfg = RewardServiceConfig(hidden_sizes=[32, 32], epochs=50, lr=1e-2, surf=surf)
             result = fit(RewardEnsemble(OBS, ACT, 3, [32, 32]), data, cfg, np.random.default_rng(seed + 100),
-                         pool, returns(pool, w))
+                         {"surf": UnlabelledSegments(pool, returns(pool, w))})
             got.append(accuracy(result.model, test[:2000], test[2000:], w))
-        assert result.pseudo_labels > 0 and result.pseudo_label_agreement > 0.7, result
+        surf = result.metrics_of("surf")
+        assert surf.pseudo_labels > 0 and surf.pseudo_label_agreement > 0.7, result
         gains.append(got[1] - got[0])
     assert np.mean(gains) >= 0.005, gains
     assert min(gains) > -0.005, gains
@@ -192,18 +185,19 @@ def test_rime_drops_or_flips_most_wrong_labels_keeps_the_right_ones_and_beats_pl
                     np.random.default_rng(seed + 100))
         rime = fit(RewardEnsemble(OBS, ACT, 3, [32, 32]), data, RewardServiceConfig(**cfg, rime=True),
                    np.random.default_rng(seed + 100))
-        status = rime.rime_status
+        selected = rime.metrics_of("rime")
+        status = selected.status
         assert (status[heldout] == NOT_TRAINED).all() and (status[~heldout] != NOT_TRAINED).all()
         train = ~heldout
         caught.append(np.isin(status[train & wrong], (FLIPPED, DROPPED)).mean())
         kept.append((status[train & ~wrong] == TRUSTED).mean())
-        assert rime.rime_trusted + rime.rime_flipped + rime.rime_dropped == train.sum()
-        assert rime.rime_flipped == (status == FLIPPED).sum() and rime.rime_dropped == (status == DROPPED).sum()
+        assert selected.trusted + selected.flipped + selected.dropped == train.sum()
+        assert selected.flipped == (status == FLIPPED).sum() and selected.dropped == (status == DROPPED).sum()
         # the audit: a flip is right when the flipped label is the true preference
         flipped = status == FLIPPED
         truly_left = env_return[flipped, 0] > env_return[flipped, 1]
-        assert rime.rime_flips_right == ((1 - y[flipped]) == truly_left).sum()
-        assert plain.rime_status is None and plain.rime_trusted == 0
+        assert selected.flips_right == ((1 - y[flipped]) == truly_left).sum()
+        assert plain.metrics_of("rime").status is None and plain.metrics_of("rime").trusted == 0
         gains.append(accuracy(rime.model, test[:2000], test[2000:], w)
                      - accuracy(plain.model, test[:2000], test[2000:], w))
     assert np.mean(caught) >= 0.6 and min(caught) >= 0.5, caught
@@ -216,12 +210,13 @@ def test_rime_trusts_everything_in_the_first_epoch_and_never_flips_a_tie():
     left, right = iid_segments(30, rng), iid_segments(30, rng)
     y = np.full(30, 0.5, np.float32)
     one = fit(RewardEnsemble(OBS, ACT, 2, [8]), PairData(left, right, y, np.zeros(30, bool)),
-              RewardServiceConfig(hidden_sizes=[8], epochs=1, rime=True), np.random.default_rng(0))
-    assert one.rime_trusted == 30 and one.rime_flipped == 0       # ρ starts at 0: −ln ρ is huge
+              RewardServiceConfig(hidden_sizes=[8], epochs=1, rime=True),
+              np.random.default_rng(0)).metrics_of("rime")
+    assert one.trusted == 30 and one.flipped == 0       # ρ starts at 0: −ln ρ is huge
     many = fit(RewardEnsemble(OBS, ACT, 2, [8]), PairData(left, right, y, np.zeros(30, bool)),
                RewardServiceConfig(hidden_sizes=[8], epochs=20, lr=1e-2, rime=True, rime_tau_upper=0.01),
-               np.random.default_rng(0))
-    assert many.rime_flipped == 0 and np.isnan(many.rime_flips_right)   # ties stay ties; no env returns
+               np.random.default_rng(0)).metrics_of("rime")
+    assert many.flipped == 0 and np.isnan(many.flips_right)   # ties stay ties; no env returns
 
 
 # ---------------------------------------------------------------- RIME's warm start
@@ -271,15 +266,17 @@ def test_warm_start_regresses_the_ensemble_on_the_state_entropy_reward_and_the_f
     fitting = BackgroundFit(RewardServiceConfig(hidden_sizes=[32, 32], epochs=2, lr=1e-4, retrain="scratch",
                                                 rime_warm_start_steps=300))
     for warm in (WarmStartData(inputs, states, refs), None):
-        fitting.start(fresh, data, inputs, inputs[:, 0], seed=1, labels_seen=10, warm=warm)
+        fitting.start(fresh, data, inputs, inputs[:, 0], seed=1, labels_seen=10,
+                      given={"rime_warm_start": warm})
         deadline = time.monotonic() + 60
         while (refit := fitting.collect()) is None:
             assert time.monotonic() < deadline
             time.sleep(0.01)
         if warm is not None:
-            assert refit.fit.warm_start.correlation > 0.8 and correlation(refit.fit.model) > 0.8
+            warmed = refit.fit.metrics_of("rime_warm_start")
+            assert warmed.correlation > 0.8 and correlation(refit.fit.model) > 0.8
         else:                                                  # no warm start: from scratch
-            assert refit.fit.warm_start is None and abs(correlation(refit.fit.model)) < 0.5
+            assert "rime_warm_start" not in refit.fit.method_metrics and abs(correlation(refit.fit.model)) < 0.5
 
 
 # ---------------------------------------------------------------- early stopping

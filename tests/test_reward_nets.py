@@ -1,13 +1,21 @@
-"""The shared reward ensemble: snapshot round trip, normalised outputs, clear input errors."""
+"""The shared reward ensemble: snapshot round trip, normalised outputs, clear input errors; the
+registry of reward model kinds and its one snapshot reader."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import REPO
 from pbrl.bus import schema as S
+from pbrl.nets.preference_transformer import PreferenceTransformerEnsemble
 from pbrl.nets.reward import RewardEnsemble
+from pbrl.nets.reward_models import MODELS, build_reward_model, model_from_snapshot, register
+from reward_service.config import REWARD_MODELS, RewardServiceConfig
 
 torch.set_num_threads(1)
 
@@ -60,3 +68,32 @@ def test_a_snapshot_that_does_not_match_its_spec_is_refused():
     msg.norm_std = 0.0
     with pytest.raises(ValueError, match="normaliser"):
         RewardEnsemble.from_snapshot(msg)
+
+
+def test_the_registry_reads_each_kinds_snapshots_and_refuses_unknown_kinds():
+    transformer = PreferenceTransformerEnsemble(3, 1, members=2, embed_dim=8, heads=2, max_length=4)
+    mlp = RewardEnsemble(obs_dim=3, act_dim=1, members=2, hidden=[4])
+    assert set(MODELS) == set(REWARD_MODELS) == {"mlp", "transformer"}   # the config's names are the registry's
+    for model, name, kind in ((mlp, "mlp", "mlp_ensemble"), (transformer, "transformer", "preference_transformer_ensemble")):
+        assert (type(model).name, type(model).kind, model.spec()["kind"]) == (name, kind, kind)
+        back = model_from_snapshot(S.decode(S.encode(model.to_snapshot()), S.RewardModelSnapshot))
+        assert type(back) is type(model) and back.spec() == model.spec()
+        assert type(model.fresh()) is type(model) and model.fresh().spec() == model.spec()
+        cfg = RewardServiceConfig(model=name, ensemble_size=2, hidden_sizes=[4], transformer_embed_dim=8,
+                                  transformer_heads=2)
+        assert type(build_reward_model(cfg, 3, 1, 4)) is type(model)
+    msg = mlp.to_snapshot()
+    msg.spec_json = msg.spec_json.replace("mlp_ensemble", "reed_encoder")
+    with pytest.raises(ValueError, match="kind 'reed_encoder', this pbrl reads 'mlp_ensemble' or "
+                                         "'preference_transformer_ensemble'"):
+        model_from_snapshot(msg)
+    with pytest.raises(ValueError, match="clashes with pbrl.nets.reward.RewardEnsemble"):
+        register("mlp", "another_kind")(type("Other", (RewardEnsemble,), {}))
+    assert MODELS["mlp"] is RewardEnsemble
+
+
+def test_the_registry_imports_no_kind_so_that_no_import_circle_is_possible():
+    code = ("import sys, pbrl.nets.reward_models; "
+            "print(sorted(m for m in sys.modules if m.startswith('pbrl.nets.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.strip() == "['pbrl.nets.reward_models']"

@@ -17,11 +17,13 @@ import scipy.stats
 import yaml
 
 from conftest import child_pid, free_port, wait_for
-from deploy import sweep as SW
+from deploy.sweep import grammar, report, runner
+from deploy.sweep import main as sweep_main
 from deploy.launch import SSH
 from pbrl.bus import schema as S
 from pbrl import stats
 from pbrl.config import ConfigError
+from pbrl.log.curves import read_run, run_finished
 from pbrl.log.reader import LogReader
 from pbrl.log.recorder import LogWriter
 
@@ -57,8 +59,8 @@ def test_a_sweep_runs_every_run_survives_ctrl_c_and_resumes_without_rerunning_fi
     runs = [first, second, "lr-0.0003_seed1", "lr-0.001_seed1"]
 
     sweep = procs.pbrl(*args, name="sweep-1")
-    wait_for(lambda: SW.run_finished(out / first) or sweep.poll() is not None, 120, "the first run to finish")
-    assert SW.run_finished(out / first), procs.output(sweep)[-3000:]
+    wait_for(lambda: run_finished(out / first) or sweep.poll() is not None, 120, "the first run to finish")
+    assert run_finished(out / first), procs.output(sweep)[-3000:]
     # the recorder prints this once its signal handlers are in place (before, a SIGINT kills it
     # with its log unfinished)
     recording = out / second / "logs" / "recorder.log"
@@ -67,7 +69,7 @@ def test_a_sweep_runs_every_run_survives_ctrl_c_and_resumes_without_rerunning_fi
     assert sweep.poll() is None, procs.output(sweep)[-3000:]
     kept = os.stat(out / first / "log.mcap")
     os.kill(sweep.pid, signal.SIGINT)
-    assert procs.wait(sweep, 90) == SW.EXIT_INTERRUPTED, procs.output(sweep)[-3000:]
+    assert procs.wait(sweep, 90) == runner.EXIT_INTERRUPTED, procs.output(sweep)[-3000:]
     text = procs.output(sweep)
     assert "interrupted: 1 of 4 runs finished (1 stopped, 2 not started)" in text, text[-2000:]
     assert f"Resume with: pbrl sweep {path} --out {out} --parallel 1" in text
@@ -75,7 +77,7 @@ def test_a_sweep_runs_every_run_survives_ctrl_c_and_resumes_without_rerunning_fi
     assert child_pid(second, "learner") is None and child_pid(second, "actor-0") is None
     with LogReader(out / second) as log:        # stopped in order: the recorder finished the log
         assert log.summary().message_count > 0
-    assert not SW.run_finished(out / second)
+    assert not run_finished(out / second)
     assert not (out / runs[2]).exists()
 
     again = procs.pbrl(*args, name="sweep-2")
@@ -89,19 +91,19 @@ def test_a_sweep_runs_every_run_survives_ctrl_c_and_resumes_without_rerunning_fi
         assert log.summary().message_count > 0
 
     for run, (lr, seed) in zip(runs, [(LRS[0], 0), (LRS[1], 0), (LRS[0], 1), (LRS[1], 1)]):
-        curve = SW.read_run(out / run)
+        curve = read_run(out / run)
         assert curve.finished and curve.steps[0] == 0 and curve.steps[-1] >= 600, (run, curve)
         with LogReader(out / run) as log:   # the setting and the seed reached the run's roles
             config = log.summary().config
         assert config["learner"]["sac"]["lr"] == lr and config["local"]["seed"] == seed
         assert config["learner"]["seed"] == seed and config["learner"]["sac"]["hidden"] == [32, 32]
-    plan = yaml.safe_load((out / SW.PLAN_FILE).read_text())
+    plan = yaml.safe_load((out / runner.PLAN_FILE).read_text())
     assert [r["run"] for r in plan["runs"]] == runs
     assert [s["name"] for s in plan["settings"]] == ["lr=0.0003", "lr=0.001"]
 
-    result = SW.report(out, resamples=2000)
+    result = report.report(out, resamples=2000)
     assert [len(s.curves) for s in result.settings] == [2, 2]
-    assert result.settings[0].final_return.values == [SW.read_run(out / r).final_return for r in runs[::2]]
+    assert result.settings[0].final_return.values == [read_run(out / r).final_return for r in runs[::2]]
     assert (out / "report.md").exists() and (out / "returns_vs_steps.png").exists()
 
 
@@ -121,7 +123,7 @@ def test_a_sweep_runs_through_pbrl_launch_on_a_cluster_file(procs, tmp_path):
     assert procs.wait(p, 100) == 0, procs.output(p)[-3000:]
     assert "through pbrl launch" in procs.output(p)
     run_dir = out / "fast_seed3"
-    curve = SW.read_run(run_dir)
+    curve = read_run(run_dir)
     assert curve.finished and curve.total_env_steps == 600
     with LogReader(run_dir) as log:
         config = log.summary().config
@@ -135,7 +137,7 @@ def test_a_sweep_runs_through_pbrl_launch_on_a_cluster_file(procs, tmp_path):
 
 
 def test_grid_and_named_settings_make_readable_runs_with_the_seed_in_local_seed(tmp_path):
-    sweep = SW.sweep_from_dict({
+    sweep = grammar.sweep_from_dict({
         "name": "acq", "base": {"local": {"steps": 2000}, "reward_service": {"epochs": 30}},
         "grid": {"reward_service.acquisition": ["disagreement", "bald"],
                  "reward_service.retrain": ["scratch", "finetune"],
@@ -155,19 +157,20 @@ def test_grid_and_named_settings_make_readable_runs_with_the_seed_in_local_seed(
                       "reward_service": {"epochs": 30, "acquisition": "bald", "retrain": "finetune"},
                       "learner": {"sac": {"hidden": [64, 64]}}}
     # pbrl local resolves each run's config: the setting's keys reach the role sections
-    local, sections = SW.resolve_run(sweep, runs[5], tmp_path)
+    local, sections = grammar.resolve_run(sweep, runs[5], tmp_path)
     assert (local.seed, local.run, local.runs_dir) == (4, runs[5].run, str(tmp_path))
     assert sections["reward_service"]["acquisition"] == "disagreement" and sections["learner"]["seed"] == 4
     # two keys that end alike are named in full; no grid and no settings: the base alone
-    twin = SW.sweep_from_dict({"grid": {"learner.seed": [1], "reward_service.seed": [2]}, "seeds": 1}, "t.yaml", "t")
+    twin = grammar.sweep_from_dict({"grid": {"learner.seed": [1], "reward_service.seed": [2]}, "seeds": 1},
+                                   "t.yaml", "t")
     assert twin.settings[0].name == "learner.seed=1,reward_service.seed=2"
-    assert [r.run for r in SW.sweep_from_dict({"seeds": 2}, "b.yaml", "b").runs()] == ["base_seed0", "base_seed1"]
+    assert [r.run for r in grammar.sweep_from_dict({"seeds": 2}, "b.yaml", "b").runs()] == ["base_seed0", "base_seed1"]
 
 
 def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
     from deploy.launch import load_cluster
 
-    sweep = SW.sweep_from_dict({"base": FAST_BASE, "grid": {"learner.sac.lr": [0.001]}, "seeds": [0, 1]},
+    sweep = grammar.sweep_from_dict({"base": FAST_BASE, "grid": {"learner.sac.lr": [0.001]}, "seeds": [0, 1]},
                                "s.yaml", "s")
     cluster = write_sweep(tmp_path, {"connect": "tls/10.0.0.1:7447", "config": "deploy/run.yaml", "hosts": {
         "head": {"roles": [{"role": "router", "args": ["--listen", "tls/0.0.0.0:7447"]},
@@ -177,7 +180,7 @@ def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
         "cluster.yaml")
     out = tmp_path / "out"
     planned = sweep.runs()[1]
-    launch = SW.cluster_launch(sweep, planned, out, cluster, python="py")
+    launch = runner.cluster_launch(sweep, planned, out, cluster, python="py")
     run_dir = out / "lr-0.001_seed1"
     assert launch.argv == ["py", "-m", "pbrl.cli", "launch", str(run_dir / "cluster.yaml"), "--run",
                            "lr-0.001_seed1", "--out", str(run_dir)]
@@ -211,15 +214,15 @@ def test_the_launch_of_a_run_on_a_cluster_file(tmp_path):
     # the recorder must write here; runs in parallel would start the router twice
     remote = write_sweep(tmp_path, {"hosts": {"w": {"ssh": "u@h", "roles": ["recorder", "learner"]}}}, "remote.yaml")
     with pytest.raises(ConfigError, match="run the recorder on this host"):
-        SW.cluster_launch(sweep, planned, out, remote)
+        runner.cluster_launch(sweep, planned, out, remote)
     with pytest.raises(ConfigError, match="same endpoint"):
-        SW.SweepRunner(sweep, out, 2, str(cluster))
-    fixed_port = SW.sweep_from_dict({"base": {"local": {"port": 7447}}, "seeds": 2}, "p.yaml", "p")
+        runner.SweepRunner(sweep, out, 2, str(cluster))
+    fixed_port = grammar.sweep_from_dict({"base": {"local": {"port": 7447}}, "seeds": 2}, "p.yaml", "p")
     with pytest.raises(ConfigError, match="local.port is set"):
-        SW.SweepRunner(fixed_port, out, 2).run()
-    learned = SW.sweep_from_dict({"base": {"local": {"method": "pebble"}}, "seeds": 1}, "l.yaml", "l")
+        runner.SweepRunner(fixed_port, out, 2).run()
+    learned = grammar.sweep_from_dict({"base": {"local": {"method": "pebble"}}, "seeds": 1}, "l.yaml", "l")
     with pytest.raises(ConfigError, match="no reward-service and no labeler role"):
-        SW.cluster_launch(learned, learned.runs()[0], out, cluster)
+        runner.cluster_launch(learned, learned.runs()[0], out, cluster)
 
 
 # ---------------------------------------------------------------- the report
@@ -265,10 +268,10 @@ def trapezoid_mean(xs, ys) -> float:
 
 
 def test_report_statistics_against_references_computed_here(tmp_path, capsys):
-    sweep = SW.sweep_from_dict({"name": "rep", "grid": {"reward_service.acquisition": ["bald", "uniform"]},
+    sweep = grammar.sweep_from_dict({"name": "rep", "grid": {"reward_service.acquisition": ["bald", "uniform"]},
                                 "seeds": 5}, "rep.yaml")
     out = tmp_path / "rep"
-    SW.write_plan(sweep, out)
+    runner.write_plan(sweep, out)
     total = 1000
     steps = [0, 500, 1000]
     # bald: five seeds, their final returns spread so that the IQM (middle three) differs from the mean
@@ -291,9 +294,9 @@ def test_report_statistics_against_references_computed_here(tmp_path, capsys):
     # seed 4 of uniform stopped halfway: left out, and listed
     write_log(out / "acquisition-uniform_seed4", "u4", total, [(10, 0, -1000.0, None), (20, 500, 0.0, None)])
 
-    assert SW.report_main([str(out), "--threshold", "-250"]) == 0
+    assert sweep_main.report_main([str(out), "--threshold", "-250"]) == 0
     printed = capsys.readouterr().out
-    result = SW.collect(out, threshold=-250)
+    result = report.collect(out, threshold=-250)
     bald, uniform = result.settings
 
     finals = [bald_returns[s][-1] for s in range(5)]
@@ -383,36 +386,36 @@ def test_statistics_match_scipy_and_the_band_matches_the_interval():
 def test_bad_sweep_files_are_refused_by_key(tmp_path, doc, message):
     path = write_sweep(tmp_path, doc)
     with pytest.raises(ConfigError, match=re.escape(message)):
-        sweep = SW.load_sweep(path)
-        SW.local_launch(sweep, sweep.runs()[0], tmp_path / "out")
+        sweep = grammar.load_sweep(path)
+        runner.local_launch(sweep, sweep.runs()[0], tmp_path / "out")
 
 
 def test_keys_pbrl_local_refuses_stop_the_sweep_before_any_run_starts(procs, tmp_path):
     path = write_sweep(tmp_path, {"base": FAST_BASE, "grid": {"learner.sac.bogus": [1]}, "seeds": 1})
     out = tmp_path / "out"
     with pytest.raises(ConfigError, match=r"setting 'bogus=1', seed 0: unknown key\(s\) bogus in learner.sac"):
-        SW.SweepRunner(SW.load_sweep(path), out, 1).run()
+        runner.SweepRunner(grammar.load_sweep(path), out, 1).run()
     path = write_sweep(tmp_path, {"base": FAST_BASE, "settings": {"m": {"local.method": "pebbel"}}, "seeds": 1})
     p = procs.pbrl("sweep", str(path), "--out", str(out), name="bad-method")
     assert procs.wait(p, 60) == 2
     assert "pbrl sweep: error: " in procs.output(p) and "local.method 'pebbel' is not one of" in procs.output(p)
     assert not out.exists(), "nothing is created for a refused sweep"
     p = procs.pbrl("sweep", "report", str(tmp_path), name="no-plan")
-    assert procs.wait(p, 60) == 2 and f"holds no {SW.PLAN_FILE}" in procs.output(p)
+    assert procs.wait(p, 60) == 2 and f"holds no {runner.PLAN_FILE}" in procs.output(p)
 
 
 def test_a_finished_run_made_with_other_settings_is_not_skipped_silently(tmp_path):
-    sweep = SW.sweep_from_dict({"base": FAST_BASE, "seeds": 1}, "s.yaml", "s")
+    sweep = grammar.sweep_from_dict({"base": FAST_BASE, "seeds": 1}, "s.yaml", "s")
     out = tmp_path / "out"
     run_dir = out / "base_seed0"
     write_log(run_dir, "base_seed0", 600, [(10, 600, -100.0, None)])
-    (run_dir / SW.RUN_CONFIG_FILE).write_text(yaml.safe_dump({"local": {"steps": 900, "seed": 0}}))
+    (run_dir / runner.RUN_CONFIG_FILE).write_text(yaml.safe_dump({"local": {"steps": 900, "seed": 0}}))
     with pytest.raises(ConfigError, match="finished with other settings"):
-        SW.SweepRunner(sweep, out, 1).run()
+        runner.SweepRunner(sweep, out, 1).run()
     # the same settings: finished, skipped, nothing started
-    (run_dir / SW.RUN_CONFIG_FILE).write_text(yaml.safe_dump(sweep.config(sweep.runs()[0])))
-    assert SW.SweepRunner(sweep, out, 1).run() == 0
-    assert sorted(p.name for p in out.iterdir()) == [".sweep.lock", "base_seed0", SW.PLAN_FILE]
+    (run_dir / runner.RUN_CONFIG_FILE).write_text(yaml.safe_dump(sweep.config(sweep.runs()[0])))
+    assert runner.SweepRunner(sweep, out, 1).run() == 0
+    assert sorted(p.name for p in out.iterdir()) == [".sweep.lock", "base_seed0", runner.PLAN_FILE]
 
 
 def test_unfinished_folders_are_moved_aside_never_deleted(tmp_path):
@@ -420,6 +423,6 @@ def test_unfinished_folders_are_moved_aside_never_deleted(tmp_path):
     for n in (1, 2):
         run_dir.mkdir()
         (run_dir / "stdout.txt").write_text(str(n))
-        assert SW.move_aside(run_dir) == tmp_path / f"r_seed0.interrupted-{n}"
+        assert runner.move_aside(run_dir) == tmp_path / f"r_seed0.interrupted-{n}"
     assert (tmp_path / "r_seed0.interrupted-2" / "stdout.txt").read_text() == "2"
     assert (tmp_path / "r_seed0.interrupted-1" / "stdout.txt").read_text() == "1"

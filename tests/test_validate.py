@@ -92,6 +92,28 @@ def test_policy_spec_obs_norm_must_be_a_bool_and_old_specs_without_it_pass():
         assert err.value.reason == "spec"
 
 
+def test_every_policy_learner_has_its_networks_and_a_spec_it_cannot_act_with_is_refused():
+    import json
+
+    from pbrl.algorithms import POLICY_LEARNERS
+    from pbrl.nets.policy import NETWORKS, PolicySpec
+
+    for name, learner in POLICY_LEARNERS.items():
+        assert learner.network in NETWORKS, name
+        assert not learner.discrete_actions or learner.discrete_network in NETWORKS, name
+    # a spec naming a learner without a policy network for discrete actions (SAC)
+    spec = PolicySpec("ppo", 4, 2, True, [8, 8])
+    msg = roundtrip(to_message(build_policy(spec), spec, 1))
+    V.check_policy_spec(msg, "policy/weights")
+    msg.algo = "sac"
+    msg.spec_json = json.dumps({**json.loads(msg.spec_json), "algo": "sac"})
+    with pytest.raises(V.Refused, match="no policy network for discrete actions") as err:
+        V.check_policy_spec(msg, "policy/weights")
+    assert err.value.reason == "spec"
+    with pytest.raises(ValueError, match="no policy network for discrete actions"):
+        build_policy(PolicySpec("sac", 4, 2, True, [8, 8]))
+
+
 def test_reward_snapshots_must_describe_an_ensemble_for_the_env():
     good = RewardEnsemble(3, 1, members=3, hidden=[8, 8]).to_snapshot()
     V.check_reward_spec(roundtrip(good), "reward/model", PENDULUM)

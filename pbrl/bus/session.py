@@ -39,7 +39,7 @@ from pbrl.bus.schema import (
     stamp,
 )
 from pbrl.bus.topics import Topics, check_name
-from pbrl.bus.validate import Refused, Refusals
+from pbrl.bus.validate import Refused, Refusals, RoleFailure
 
 log = logging.getLogger(__name__)
 
@@ -160,7 +160,7 @@ class Inbox:
             pass
 
 
-class BusClosed(RuntimeError):
+class BusClosed(RoleFailure):
     """The session closed while a process was still reading from it."""
 
 

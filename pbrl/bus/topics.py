@@ -27,22 +27,72 @@ from pbrl.bus.schema import (
 
 ROOT = "pbrl"
 
+# the relative keys (under pbrl/<run>/): fixed ones, per-process patterns, and the per-process keys
+EVERYTHING = "**"
+TRAJ_ALL = "traj/*"
+POLICY_WEIGHTS = "policy/weights"
+POLICY_LATEST = "policy/latest"
+FLOW_CREDITS = "flow/credits"
+REWARD_MODEL = "reward/model"
+REWARD_LATEST = "reward/latest"
+REWARD_PREDICT = "reward/predict"
+QUERIES_NEXT_ALL = "queries/next/*"
+QUERIES_ISSUED = "queries/issued"
+LABELS_ALL = "labels/*"
+ACKS_ALL = "acks/*"
+METRICS_ALL = "metrics/*"
+STATUS_ALL = "status/*/*"
+
+
+def traj_key(actor_id: str) -> str:
+    return f"traj/{actor_id}"
+
+
+def queries_next_key(labeler_id: str) -> str:
+    return f"queries/next/{labeler_id}"
+
+
+def labels_key(labeler_id: str) -> str:
+    return f"labels/{labeler_id}"
+
+
+def acks_key(labeler_id: str) -> str:
+    return f"acks/{labeler_id}"
+
+
+def metrics_key(source_id: str) -> str:
+    return f"metrics/{source_id}"
+
+
+def status_key(role: str, process_id: str) -> str:
+    return f"status/{role}/{process_id}"
+
+
+def names_of(process_id: str) -> str:
+    """The chunk matching every ``<process_id>.<name>`` labeler id (not ``process_id`` itself):
+    zenoh's ``$*`` matches within one chunk."""
+    return f"{process_id}.$*"
+
+
 # relative key pattern -> message type put there (for queryables: the reply type)
 TOPIC_SCHEMAS: dict[str, type[Message]] = {
-    "traj/*": TrajectoryChunk,
-    "policy/weights": PolicyWeights,
-    "policy/latest": PolicyWeights,
-    "flow/credits": FlowControl,
-    "reward/model": RewardModelSnapshot,
-    "reward/latest": RewardModelSnapshot,
-    "reward/predict": RewardPredictReply,
-    "queries/next/*": PreferenceQuery,
-    "queries/issued": PreferenceQuery,
-    "labels/*": Label,
-    "acks/*": LabelAck,
-    "metrics/*": Metrics,
-    "status/*/*": ProcessStatus,
+    TRAJ_ALL: TrajectoryChunk,
+    POLICY_WEIGHTS: PolicyWeights,
+    POLICY_LATEST: PolicyWeights,
+    FLOW_CREDITS: FlowControl,
+    REWARD_MODEL: RewardModelSnapshot,
+    REWARD_LATEST: RewardModelSnapshot,
+    REWARD_PREDICT: RewardPredictReply,
+    QUERIES_NEXT_ALL: PreferenceQuery,
+    QUERIES_ISSUED: PreferenceQuery,
+    LABELS_ALL: Label,
+    ACKS_ALL: LabelAck,
+    METRICS_ALL: Metrics,
+    STATUS_ALL: ProcessStatus,
 }
+
+# the first chunk of the keys that name their sender in the second ("traj" of traj/<id>)
+PER_SOURCE = frozenset(p.split("/")[0] for p in TOPIC_SCHEMAS if p.split("/")[1:2] == ["*"])
 
 _SEGMENT_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.")
 
@@ -114,47 +164,47 @@ class Topics:
 
     @property
     def everything(self) -> str:
-        return self.key("**")
+        return self.key(EVERYTHING)
 
     def traj(self, actor_id: str) -> str:
-        return self.key(f"traj/{actor_id}")
+        return self.key(traj_key(actor_id))
 
     @property
     def traj_all(self) -> str:
-        return self.key("traj/*")
+        return self.key(TRAJ_ALL)
 
     @property
     def policy_weights(self) -> str:
-        return self.key("policy/weights")
+        return self.key(POLICY_WEIGHTS)
 
     @property
     def policy_latest(self) -> str:
-        return self.key("policy/latest")
+        return self.key(POLICY_LATEST)
 
     @property
     def flow_credits(self) -> str:
-        return self.key("flow/credits")
+        return self.key(FLOW_CREDITS)
 
     @property
     def reward_model(self) -> str:
-        return self.key("reward/model")
+        return self.key(REWARD_MODEL)
 
     @property
     def reward_latest(self) -> str:
-        return self.key("reward/latest")
+        return self.key(REWARD_LATEST)
 
     @property
     def reward_predict(self) -> str:
-        return self.key("reward/predict")
+        return self.key(REWARD_PREDICT)
 
     def queries_next(self, labeler_id: str) -> str:
         """Where ``labeler_id`` pulls its next query (``?lease_s=S``): the key names the labeler."""
-        return self.key(f"queries/next/{labeler_id}")
+        return self.key(queries_next_key(labeler_id))
 
     @property
     def queries_next_all(self) -> str:
         """What the reward service serves: every labeler's ``queries/next/<labeler_id>``."""
-        return self.key("queries/next/*")
+        return self.key(QUERIES_NEXT_ALL)
 
     def queries_next_labeler(self, key: str) -> str:
         """The labeler id of a ``queries/next/<labeler_id>`` key of this run; ValueError for any
@@ -164,41 +214,41 @@ class Topics:
             'labeler-human.alice'
         """
         relative = self.relative(key)
-        head, _, labeler_id = relative.rpartition("/")
-        if head != "queries/next":
+        labeler_id = relative.rpartition("/")[2]
+        if not match(QUERIES_NEXT_ALL, relative):
             raise ValueError(f"ask on queries/next/<your labeler id>, not {relative[:80]!r}")
         return check_name("labeler id", labeler_id)
 
     @property
     def queries_issued(self) -> str:
         """Every query the reward service issues, once, when it issues it (for the log)."""
-        return self.key("queries/issued")
+        return self.key(QUERIES_ISSUED)
 
     def labels(self, labeler_id: str) -> str:
-        return self.key(f"labels/{labeler_id}")
+        return self.key(labels_key(labeler_id))
 
     @property
     def labels_all(self) -> str:
-        return self.key("labels/*")
+        return self.key(LABELS_ALL)
 
     def acks(self, labeler_id: str) -> str:
-        return self.key(f"acks/{labeler_id}")
+        return self.key(acks_key(labeler_id))
 
     @property
     def acks_all(self) -> str:
-        return self.key("acks/*")
+        return self.key(ACKS_ALL)
 
     def acks_of_names(self, process_id: str) -> str:
         """The acks of every ``<process_id>.<name>`` labeler (not of ``process_id`` itself:
-        that is :meth:`acks`); zenoh's ``$*`` matches within one chunk."""
-        return self.key(f"acks/{process_id}.$*")
+        that is :meth:`acks`)."""
+        return self.key(acks_key(names_of(process_id)))
 
     def metrics(self, source_id: str) -> str:
-        return self.key(f"metrics/{source_id}")
+        return self.key(metrics_key(source_id))
 
     def status(self, role: str, process_id: str) -> str:
-        return self.key(f"status/{role}/{process_id}")
+        return self.key(status_key(role, process_id))
 
     @property
     def status_all(self) -> str:
-        return self.key("status/*/*")
+        return self.key(STATUS_ALL)

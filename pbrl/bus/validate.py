@@ -24,7 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbrl import envs
+from pbrl.algorithms import POLICY_LEARNERS
 from pbrl.bus import schema as S
+from pbrl.bus.topics import PER_SOURCE
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +38,11 @@ MAX_MEMBERS = 256              # reward ensemble members
 MAX_DIM = 1 << 20              # observation or action size a spec may declare
 MAX_WINDOW_CHUNKS = 4096       # a FlowControl window
 MAX_METRIC_STEP = (1 << 63) - 1
+
+
+class RoleFailure(RuntimeError):
+    """A failure of the role's own state (its bus session closed, say), never an input's fault:
+    :meth:`Refusals.guard` lets it through."""
 
 
 class Refused(S.MessageError):
@@ -52,7 +59,7 @@ def topic_kind(key: str) -> str:
     parts = key.split("/")[2:] if key.startswith("pbrl/") else key.split("/")
     if not parts:
         return "unknown"
-    if parts[0] in ("traj", "labels", "acks", "metrics", "status"):
+    if parts[0] in PER_SOURCE:
         return parts[0]
     return "/".join(parts[:2])[:64]
 
@@ -108,7 +115,8 @@ class Refusals:
 
     def guard(self, key: str) -> "_Guard":
         """``with refusals.guard(key): handle(msg)``: a refusal or error is counted, not raised.
-        A closed bus, an OSError (the role's disk or files) and KeyboardInterrupt still propagate."""
+        A :class:`RoleFailure` (a closed bus), an OSError (the role's disk or files) and
+        KeyboardInterrupt still propagate."""
         return _Guard(self, key)
 
     def as_metrics(self) -> dict[str, float]:
@@ -126,10 +134,8 @@ class _Guard:
     def __exit__(self, exc_type, exc, tb) -> bool:
         if exc is None:
             return False
-        from pbrl.bus.session import BusClosed
-
         # the role's own state failing (a closed bus, a journal or disk error) is not an input's fault
-        if not isinstance(exc, Exception) or isinstance(exc, (BusClosed, OSError)):
+        if not isinstance(exc, Exception) or isinstance(exc, (RoleFailure, OSError)):
             return False
         if isinstance(exc, S.MessageError):
             self.refusals.refuse(exc, self.key)
@@ -342,15 +348,17 @@ def check_policy_spec(msg: S.PolicyWeights, topic: str, env: EnvSpec | None = No
     """The policy a PolicyWeights describes is one pbrl can build, and (given ``env``) acts in it."""
     spec = _json_spec(msg.spec_json, topic)
     algo = spec.get("algo")
-    if algo not in ("sac", "ppo") or algo != msg.algo:
+    if not isinstance(algo, str) or algo not in POLICY_LEARNERS or algo != msg.algo:
         raise Refused(topic, "spec", f"policy algo {str(algo)[:20]!r} (message says {msg.algo[:20]!r}) "
-                                     "is not sac or ppo")
+                                     f"is not {' or '.join(POLICY_LEARNERS)}")
     obs_dim = _int(spec, "obs_dim", topic, 1, MAX_DIM)
     act_dim = _int(spec, "act_dim", topic, 1, MAX_DIM)
     _hidden(spec, "hidden", topic)
     discrete = spec.get("discrete", False)
     if not isinstance(discrete, bool):
         raise Refused(topic, "spec", f"spec discrete must be true or false, not {discrete!r}")
+    if discrete and not POLICY_LEARNERS[algo].discrete_actions:
+        raise Refused(topic, "spec", f"{algo} has no policy network for discrete actions")
     obs_norm = spec.get("obs_norm", False)  # absent in specs from before observation normalisers
     if not isinstance(obs_norm, bool):
         raise Refused(topic, "spec", f"spec obs_norm must be true or false, not {str(obs_norm)[:20]!r}")

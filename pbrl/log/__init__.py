@@ -1,1 +1,2 @@
-"""The run's log: the recorder (the MCAP writer), the reader and recovery, replay and the report."""
+"""The run's log: the recorder (the MCAP writer), the reader and recovery, the queries and labels
+read back (labels.py), replay and the report."""

@@ -17,6 +17,8 @@ import math
 from collections import defaultdict
 from pathlib import Path
 
+from pbrl.bus import topics as T
+from pbrl.bus.schema import Label
 from pbrl.log.reader import LogReader
 
 
@@ -28,9 +30,9 @@ def collect(path: str) -> dict:
     start_ns = None
     with LogReader(path) as log:
         summary = log.summary()
-        for m in log.messages(["metrics/*", "labels/*"]):
+        for m in log.messages([T.METRICS_ALL, T.LABELS_ALL]):
             start_ns = m.log_time_ns if start_ns is None else start_ns
-            if m.topic.split("/")[2] == "labels":
+            if isinstance(m.msg, Label):
                 labels_by[m.msg.labeler_id or m.topic.rsplit("/", 1)[-1]].append(m.log_time_ns)
                 continue
             values = dict(m.msg.values)

@@ -2,12 +2,13 @@
 
 A policy is a torchrl ``ProbabilisticActor`` reading ``observation`` and writing ``action`` (and
 ``action_log_prob``), built from a :class:`PolicySpec` that travels as JSON in every
-``PolicyWeights`` message, so an actor rebuilds exactly the learner's network:
+``PolicyWeights`` message, so an actor rebuilds exactly the learner's network. The spec names its
+learner; pbrl.algorithms says which of the ``NETWORKS`` that learner's policy is:
 
-- SAC, continuous actions: MLP -> (loc, scale) -> TanhNormal squashed into the action bounds.
-- PPO, continuous actions: MLP -> loc, state-independent scale -> IndependentNormal (the env
-  clips to its bounds, as CleanRL's PPO does).
-- PPO, discrete actions: MLP -> logits -> Categorical.
+- squashed_gaussian (SAC): MLP -> (loc, scale) -> TanhNormal squashed into the action bounds.
+- gaussian (PPO, continuous actions): MLP -> loc, state-independent scale -> IndependentNormal
+  (the env clips to its bounds, as CleanRL's PPO does).
+- categorical (PPO, discrete actions): MLP -> logits -> Categorical.
 
 With ``obs_norm`` in the spec, the net's first layer is a :class:`RunningMeanStd` that
 standardises the observation with running statistics (CleanRL's NormalizeObservation, clipped to
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -29,9 +31,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, IndependentNormal, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
+from pbrl.algorithms import discrete_learners, policy_learner
 from pbrl.bus import schema as S
-
-ALGOS = ("sac", "ppo")
 
 
 @dataclass
@@ -57,16 +58,15 @@ class PolicySpec:
 
 
 def spec_for_env(env: gym.Env, algo: str, hidden: list[int], obs_norm: bool = False) -> PolicySpec:
-    if algo not in ALGOS:
-        raise ValueError(f"algo {algo!r} is not one of {', '.join(ALGOS)}")
+    learner = policy_learner(algo)
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, gym.spaces.Box):
         raise ValueError(f"observation space {obs_space} is not a Box: pbrl needs vector observations")
     obs_dim = int(np.prod(obs_space.shape))
     if isinstance(act_space, gym.spaces.Discrete):
-        if algo == "sac":
-            raise ValueError(f"SAC needs continuous actions; {env.spec.id if env.spec else env} has "
-                             f"{act_space}: use --algo ppo")
+        if not learner.discrete_actions:
+            raise ValueError(f"{algo.upper()} needs continuous actions; {env.spec.id if env.spec else env} "
+                             f"has {act_space}: use --algo {' or '.join(discrete_learners())}")
         return PolicySpec(algo, obs_dim, int(act_space.n), True, list(hidden), obs_norm=obs_norm)
     if not isinstance(act_space, gym.spaces.Box):
         raise ValueError(f"action space {act_space} is neither Box nor Discrete")
@@ -138,32 +138,53 @@ class _StateIndependentScale(nn.Module):
         return loc, self.log_std.exp().expand_as(loc)
 
 
-def build_policy(spec: PolicySpec) -> ProbabilisticActor:
-    if spec.discrete:
-        net = MLP(in_features=spec.obs_dim, out_features=spec.act_dim, num_cells=spec.hidden,
-                  activation_class=nn.Tanh)
-        module = TensorDictModule(_normalised(spec, net), in_keys=["observation"], out_keys=["logits"])
-        return ProbabilisticActor(module, in_keys=["logits"], out_keys=["action"],
-                                  distribution_class=torch.distributions.Categorical,
-                                  return_log_prob=True)
+def _categorical(spec: PolicySpec) -> ProbabilisticActor:
+    net = MLP(in_features=spec.obs_dim, out_features=spec.act_dim, num_cells=spec.hidden,
+              activation_class=nn.Tanh)
+    module = TensorDictModule(_normalised(spec, net), in_keys=["observation"], out_keys=["logits"])
+    return ProbabilisticActor(module, in_keys=["logits"], out_keys=["action"],
+                              distribution_class=torch.distributions.Categorical,
+                              return_log_prob=True)
+
+
+def _squashed_gaussian(spec: PolicySpec) -> ProbabilisticActor:
     low = torch.tensor(spec.action_low, dtype=torch.float32)
     high = torch.tensor(spec.action_high, dtype=torch.float32)
-    if spec.algo == "sac":
-        net = nn.Sequential(
-            MLP(in_features=spec.obs_dim, out_features=2 * spec.act_dim, num_cells=spec.hidden,
-                activation_class=nn.ReLU),
-            NormalParamExtractor(),
-        )
-        module = TensorDictModule(_normalised(spec, net), in_keys=["observation"], out_keys=["loc", "scale"])
-        return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
-                                  distribution_kwargs={"low": low, "high": high},
-                                  return_log_prob=True)
+    net = nn.Sequential(
+        MLP(in_features=spec.obs_dim, out_features=2 * spec.act_dim, num_cells=spec.hidden,
+            activation_class=nn.ReLU),
+        NormalParamExtractor(),
+    )
+    module = TensorDictModule(_normalised(spec, net), in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+                              distribution_kwargs={"low": low, "high": high},
+                              return_log_prob=True)
+
+
+def _gaussian(spec: PolicySpec) -> ProbabilisticActor:
     trunk = MLP(in_features=spec.obs_dim, out_features=spec.act_dim, num_cells=spec.hidden,
                 activation_class=nn.Tanh)
     module = TensorDictModule(_StateIndependentScale(_normalised(spec, trunk), spec.act_dim),
                               in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(module, in_keys=["loc", "scale"], distribution_class=IndependentNormal,
                               return_log_prob=True)
+
+
+# network kind (pbrl.algorithms' PolicyLearner.network, .discrete_network) -> its builder
+NETWORKS: dict[str, Callable[[PolicySpec], ProbabilisticActor]] = {
+    "squashed_gaussian": _squashed_gaussian,
+    "gaussian": _gaussian,
+    "categorical": _categorical,
+}
+
+
+def build_policy(spec: PolicySpec) -> ProbabilisticActor:
+    """The network of ``spec``'s learner for its kind of actions; ValueError for a learner that
+    has none for them."""
+    kind = policy_learner(spec.algo).network_for(spec.discrete)
+    if not kind:
+        raise ValueError(f"{spec.algo} has no policy network for discrete actions")
+    return NETWORKS[kind](spec)
 
 
 def act(policy: ProbabilisticActor, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

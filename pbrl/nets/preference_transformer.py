@@ -25,6 +25,9 @@ reward of that step given what came before it, while z_t mixes the rewards of ot
 window by attention. A window at an episode's start is shorter (positions 0..k-1, as the authors'
 left padding with a mask computes). The served reward is normalised as the MLP ensemble's is,
 (raw - norm_mean) / norm_std, the normaliser travelling in the snapshot.
+
+A reward model kind (pbrl.nets.reward_models), registered as reward_service.model "transformer",
+snapshot kind "preference_transformer_ensemble": offline refits only.
 """
 
 from __future__ import annotations
@@ -37,8 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pbrl.nets.reward import checked_inputs, load_snapshot, snapshot_of, snapshot_spec, standardise_inputs
-from pbrl.bus.schema import RewardModelSnapshot
+from pbrl.nets.reward_models import RewardModel, register
 
 SPEC_KIND = "preference_transformer_ensemble"
 WINDOW_BATCH = 2048   # windows per forward pass of a relabel
@@ -86,7 +88,8 @@ class PreferenceTransformer(nn.Module):
         return reward, score, weights
 
 
-class PreferenceTransformerEnsemble(nn.Module):
+@register("transformer", SPEC_KIND)
+class PreferenceTransformerEnsemble(RewardModel):
     """M Preference Transformer members; ensemble mean and std as :class:`~pbrl.nets.reward.RewardEnsemble`.
 
     ``obs_dim``/``act_dim`` are the flattened per-step sizes; ``state_only`` drops the action
@@ -95,7 +98,6 @@ class PreferenceTransformerEnsemble(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int = 0, members: int = 3, embed_dim: int = 32,
                  layers: int = 1, heads: int = 4, max_length: int = 50, state_only: bool = False,
                  generator: torch.Generator | None = None):
-        super().__init__()
         if obs_dim < 1 or members < 1 or act_dim < 0 or embed_dim < 1 or layers < 1 or heads < 1 \
                 or max_length < 1 or embed_dim % heads:
             raise ValueError(f"bad Preference Transformer shape: obs_dim={obs_dim} act_dim={act_dim} "
@@ -103,15 +105,11 @@ class PreferenceTransformerEnsemble(nn.Module):
                              f"max_length={max_length} (embed_dim must be a multiple of heads)")
         if not state_only and act_dim == 0:
             raise ValueError("a state-action reward net needs act_dim >= 1; use state_only=True for r̂(s)")
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.members = int(members)
+        super().__init__(obs_dim, act_dim, members, state_only)
         self.embed_dim = int(embed_dim)
         self.layers = int(layers)
         self.heads = int(heads)
         self.max_length = int(max_length)
-        self.state_only = bool(state_only)
-        self.input_dim = self.obs_dim + (0 if self.state_only else self.act_dim)
         # nn's layers initialise from the global generator: seed it from ``generator`` for the build
         seed = None if generator is None else int(torch.randint(2**62, (1,), generator=generator))
         with torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext():
@@ -120,17 +118,6 @@ class PreferenceTransformerEnsemble(nn.Module):
             self.nets = nn.ModuleList(
                 PreferenceTransformer(self.input_dim, self.embed_dim, self.layers, self.heads, self.max_length)
                 for _ in range(self.members))
-        self.register_buffer("in_mean", torch.zeros(self.input_dim))
-        self.register_buffer("in_std", torch.ones(self.input_dim))
-        self.version = 0
-        self.norm_mean = 0.0
-        self.norm_std = 1.0
-        self.num_labels = 0
-        self.heldout_accuracy = float("nan")
-
-    @property
-    def device(self) -> torch.device:
-        return self.in_mean.device
 
     # ------------------------------------------------------------------ description
 
@@ -139,20 +126,17 @@ class PreferenceTransformerEnsemble(nn.Module):
                 "act_dim": self.act_dim, "embed_dim": self.embed_dim, "layers": self.layers,
                 "heads": self.heads, "max_length": self.max_length, "state_only": self.state_only}
 
-    def fresh(self, generator: torch.Generator | None = None) -> "PreferenceTransformerEnsemble":
-        """A newly initialised ensemble of the same shape (no normalisers, version 0)."""
-        s = self.spec()
-        return PreferenceTransformerEnsemble(s["obs_dim"], s["act_dim"], s["members"], s["embed_dim"],
-                                             s["layers"], s["heads"], s["max_length"], s["state_only"],
-                                             generator=generator)
+    @classmethod
+    def from_spec(cls, spec: dict, generator: torch.Generator | None = None) -> "PreferenceTransformerEnsemble":
+        return cls(spec["obs_dim"], spec["act_dim"], spec["members"], spec["embed_dim"], spec["layers"],
+                   spec["heads"], spec["max_length"], spec["state_only"], generator=generator)
 
-    def set_input_normaliser(self, inputs: Tensor | np.ndarray) -> None:
-        standardise_inputs(self, inputs)
-
-    def inputs(self, obs, act=None, lead: int = 1) -> Tensor:
-        """Net inputs [*lead_shape, input_dim], as :meth:`RewardEnsemble.inputs
-        <pbrl.nets.reward.RewardEnsemble.inputs>`; raises ValueError when a size does not fit."""
-        return checked_inputs(obs, act, lead, self.obs_dim, self.act_dim, self.state_only)
+    @classmethod
+    def from_config(cls, cfg, obs_dim: int, act_dim: int, segment_length: int,
+                    generator: torch.Generator | None = None) -> "PreferenceTransformerEnsemble":
+        """ensemble_size members of the transformer_* sizes, for segments of up to ``segment_length`` steps."""
+        return cls(obs_dim, act_dim, cfg.ensemble_size, cfg.transformer_embed_dim, cfg.transformer_layers,
+                   cfg.transformer_heads, segment_length, cfg.state_only, generator=generator)
 
     # ------------------------------------------------------------------ evaluation
 
@@ -184,25 +168,6 @@ class PreferenceTransformerEnsemble(nn.Module):
         """The preference-attention weights softmax_t(q_i·k_t/√d): x [N, L, input_dim] ->
         [K, N, L, L] (row i: how much each step t weighs in z_i); which steps decided a preference."""
         return torch.stack([w for _, _, w in self._members(x, None)])
-
-    # ------------------------------------------------------------------ snapshots
-
-    def to_snapshot(self) -> RewardModelSnapshot:
-        return snapshot_of(self)
-
-    @classmethod
-    def from_snapshot(cls, msg: RewardModelSnapshot,
-                      device: torch.device | str | None = None) -> "PreferenceTransformerEnsemble":
-        """Rebuild a refit model (on ``device``, default the CPU); raises ValueError if the
-        snapshot does not describe one."""
-        spec = snapshot_spec(msg, SPEC_KIND)
-        try:
-            model = cls(spec["obs_dim"], spec["act_dim"], spec["members"], spec["embed_dim"], spec["layers"],
-                        spec["heads"], spec["max_length"], spec["state_only"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"reward model snapshot v{msg.version}: spec {spec} lacks or garbles {exc}") from None
-        load_snapshot(model, msg)
-        return model if device is None else model.to(device)
 
 
 # ---------------------------------------------------------------------- relabeling by episode windows

@@ -21,20 +21,18 @@ results back on the inputs' device (the CPU for numpy), :meth:`~RewardEnsemble.r
 device wrote them. Without gradients (``torch.no_grad``) :meth:`~RewardEnsemble.raw` takes an
 evaluation path that allocates nothing per row block on the CPU (see :meth:`_evaluate`).
 
-A snapshot may also hold a Preference Transformer (pbrl.nets.preference_transformer, offline refits):
-:func:`model_from_snapshot` rebuilds whichever kind its spec names.
+A reward model kind (pbrl.nets.reward_models), registered as reward_service.model "mlp", snapshot
+kind "mlp_ensemble": the only kind the bus carries.
 """
 
 from __future__ import annotations
 
-import json
 import math
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pbrl.bus.schema import RewardModelSnapshot, pack_named, unpack_named
+from pbrl.nets.reward_models import RewardModel, register
 
 SPEC_KIND = "mlp_ensemble"
 LEAKY_SLOPE = 0.01  # Christiano et al. 2017: leaky ReLU, alpha 0.01
@@ -42,58 +40,8 @@ CPU_BLOCK_ROWS = 2048  # rows per block of a CPU evaluation: its intermediates s
                        # in one reused workspace (a fresh 10,000-row intermediate costs page faults)
 
 
-def _tensor(x) -> Tensor:
-    if isinstance(x, np.ndarray) and not x.flags.writeable:
-        x = x.copy()  # torch warns on read-only arrays, such as those unpacked from a message
-    return torch.as_tensor(x)
-
-
-def flat_inputs(obs, act, state_only: bool, lead: int = 1) -> Tensor:
-    """Net inputs [*lead_shape, D] float32: each step's obs, then (unless ``state_only``) its action,
-    flattened after the ``lead`` leading dims. No size checks: :meth:`RewardEnsemble.inputs` checks
-    against a model, this serves data that has none yet (labelled pairs, candidate features)."""
-    o = _tensor(obs)
-    lead_shape = o.shape[:lead]
-    o = o.reshape(*lead_shape, math.prod(o.shape[lead:])).to(torch.float32)
-    if state_only:
-        return o
-    a = _tensor(act)
-    return torch.cat([o, a.reshape(*lead_shape, math.prod(a.shape[lead:])).to(torch.float32)], dim=-1)
-
-
-def standardise_inputs(model: nn.Module, inputs: Tensor | np.ndarray) -> None:
-    """Set a reward model's input normaliser (its in_mean/in_std buffers) to the mean/std of
-    ``inputs`` [N, input_dim]."""
-    x = torch.as_tensor(inputs, dtype=torch.float32).reshape(-1, model.input_dim)
-    model.in_mean.copy_(x.mean(0))
-    model.in_std.copy_(x.std(0, unbiased=False).clamp_min(1e-6))
-
-
-def checked_inputs(obs, act, lead: int, obs_dim: int, act_dim: int, state_only: bool) -> Tensor:
-    """:func:`flat_inputs` of a model of these sizes, after checking obs and act against them;
-    raises ValueError naming the problem."""
-    o = _tensor(obs)
-    if o.dim() < lead:
-        raise ValueError(f"obs has shape {list(o.shape)}: expected {lead} batch dim(s) then the observation")
-    lead_shape, step_shape = o.shape[:lead], list(o.shape[lead:])
-    if math.prod(step_shape) != obs_dim:
-        raise ValueError(f"observation size {math.prod(step_shape)} (shape {step_shape}) "
-                         f"does not match this reward model's obs_dim {obs_dim}")
-    if state_only:
-        return flat_inputs(o, None, True, lead)
-    a = None if act is None else _tensor(act)
-    if a is None or (a.numel() == 0 and o.numel() > 0):
-        raise ValueError(f"this reward model is r̂(s,a): send actions [batch, {act_dim}] with the observations")
-    if tuple(a.shape[:lead]) != tuple(lead_shape):
-        raise ValueError(f"actions have batch shape {list(a.shape[:lead])} but observations "
-                         f"{list(lead_shape)}: send one action per observation")
-    if math.prod(a.shape[lead:]) != act_dim:
-        raise ValueError(f"action size {math.prod(a.shape[lead:])} does not match this reward model's "
-                         f"act_dim {act_dim}")
-    return flat_inputs(o, a, False, lead)
-
-
-class RewardEnsemble(nn.Module):
+@register("mlp", SPEC_KIND)
+class RewardEnsemble(RewardModel):
     """K independent MLP reward nets evaluated together.
 
     ``obs_dim``/``act_dim`` are the flattened per-step sizes; ``state_only`` drops the action
@@ -102,18 +50,13 @@ class RewardEnsemble(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int = 0, members: int = 3,
                  hidden: tuple[int, ...] | list[int] = (64, 64), state_only: bool = False,
                  generator: torch.Generator | None = None):
-        super().__init__()
         if obs_dim < 1 or members < 1 or act_dim < 0 or any(h < 1 for h in hidden):
             raise ValueError(f"bad ensemble shape: obs_dim={obs_dim} act_dim={act_dim} "
                              f"members={members} hidden={list(hidden)}")
         if not state_only and act_dim == 0:
             raise ValueError("a state-action reward net needs act_dim >= 1; use state_only=True for r̂(s)")
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.members = int(members)
+        super().__init__(obs_dim, act_dim, members, state_only)
         self.hidden = [int(h) for h in hidden]
-        self.state_only = bool(state_only)
-        self.input_dim = self.obs_dim + (0 if self.state_only else self.act_dim)
         sizes = [self.input_dim, *self.hidden, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -123,23 +66,12 @@ class RewardEnsemble(nn.Module):
             b = torch.empty(self.members, 1, fan_out).uniform_(-bound, bound, generator=generator)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
-        self.register_buffer("in_mean", torch.zeros(self.input_dim))
-        self.register_buffer("in_std", torch.ones(self.input_dim))
-        self.version = 0
-        self.norm_mean = 0.0
-        self.norm_std = 1.0
-        self.num_labels = 0
-        self.heldout_accuracy = float("nan")
         self._workspace: Tensor | None = None   # the CPU evaluation's reused intermediates
 
     def __getstate__(self):  # copies (deepcopy, pickle) do not carry the workspace
         state = self.__dict__.copy()
         state["_workspace"] = None
         return state
-
-    @property
-    def device(self) -> torch.device:
-        return self.in_mean.device
 
     # ------------------------------------------------------------------ description
 
@@ -148,23 +80,18 @@ class RewardEnsemble(nn.Module):
                 "act_dim": self.act_dim, "hidden": self.hidden, "state_only": self.state_only,
                 "activation": "leaky_relu"}
 
-    def fresh(self, generator: torch.Generator | None = None) -> "RewardEnsemble":
-        """A newly initialised ensemble of the same shape (no normalisers, version 0)."""
-        s = self.spec()
-        return RewardEnsemble(s["obs_dim"], s["act_dim"], s["members"], s["hidden"], s["state_only"],
-                              generator=generator)
+    @classmethod
+    def from_spec(cls, spec: dict, generator: torch.Generator | None = None) -> "RewardEnsemble":
+        return cls(spec["obs_dim"], spec["act_dim"], spec["members"], spec["hidden"], spec["state_only"],
+                   generator=generator)
 
-    def set_input_normaliser(self, inputs: Tensor | np.ndarray) -> None:
-        standardise_inputs(self, inputs)
+    @classmethod
+    def from_config(cls, cfg, obs_dim: int, act_dim: int, segment_length: int,
+                    generator: torch.Generator | None = None) -> "RewardEnsemble":
+        """ensemble_size members of hidden_sizes (any segment length)."""
+        return cls(obs_dim, act_dim, cfg.ensemble_size, cfg.hidden_sizes, cfg.state_only, generator=generator)
 
     # ------------------------------------------------------------------ evaluation
-
-    def inputs(self, obs, act=None, lead: int = 1) -> Tensor:
-        """Net inputs [*lead_shape, input_dim] from obs [*lead_shape, *obs_shape] and act
-        [*lead_shape, *act_shape] (``lead`` leading dims are kept, the rest flattened).
-
-        Raises ValueError naming the problem when a size does not match this model."""
-        return checked_inputs(obs, act, lead, self.obs_dim, self.act_dim, self.state_only)
 
     def raw(self, x: Tensor) -> Tensor:
         """Unnormalised rewards on the model's device. x: [M, input_dim] (every member sees the same
@@ -291,82 +218,3 @@ class RewardEnsemble(nn.Module):
         torch.mean((members - mean).square_(), 0, out=std).sqrt_()   # the population std
         result = result.to(x.device)
         return result[:K], result[K], result[K + 1]
-
-    # ------------------------------------------------------------------ snapshots
-
-    def to_snapshot(self) -> RewardModelSnapshot:
-        return snapshot_of(self)
-
-    @classmethod
-    def from_snapshot(cls, msg: RewardModelSnapshot, device: torch.device | str | None = None) -> "RewardEnsemble":
-        """Rebuild a published model (on ``device``, default the CPU); raises ValueError if the
-        snapshot does not describe one."""
-        spec = snapshot_spec(msg, SPEC_KIND)
-        model = cls(spec["obs_dim"], spec["act_dim"], spec["members"], spec["hidden"], spec["state_only"])
-        load_snapshot(model, msg)
-        return model if device is None else model.to(device)
-
-
-def snapshot_of(model: nn.Module) -> RewardModelSnapshot:
-    """A model's snapshot: its spec, CPU tensors and bookkeeping (version, normaliser, labels,
-    held-out accuracy); :func:`load_snapshot` reads it back."""
-    msg = RewardModelSnapshot(
-        version=model.version, spec_json=json.dumps(model.spec(), sort_keys=True),
-        norm_mean=model.norm_mean, norm_std=model.norm_std, num_labels=model.num_labels,
-        heldout_accuracy=model.heldout_accuracy,
-    )
-    pack_named({k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}, msg.tensors)
-    return msg
-
-
-def snapshot_spec(msg: RewardModelSnapshot, kind: str) -> dict:
-    """The spec of a snapshot that must be of ``kind``; raises ValueError otherwise."""
-    try:
-        spec = json.loads(msg.spec_json)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"reward model snapshot v{msg.version}: spec_json is not JSON ({exc})") from None
-    if not isinstance(spec, dict) or spec.get("kind") != kind:
-        got = spec.get("kind") if isinstance(spec, dict) else None
-        raise ValueError(f"reward model snapshot v{msg.version} is of kind {got!r}, this pbrl reads {kind!r}")
-    return spec
-
-
-def load_snapshot(model: nn.Module, msg: RewardModelSnapshot) -> None:
-    """Load a snapshot's tensors and bookkeeping (version, normaliser, labels, held-out accuracy)
-    into ``model``, built from its spec; raises ValueError when they do not fit it."""
-    tensors = unpack_named(msg.tensors, "reward/model")
-    expected = model.state_dict()
-    if set(tensors) != set(expected):
-        raise ValueError(f"reward model snapshot v{msg.version}: tensors {sorted(tensors)} do not "
-                         f"match the spec's {sorted(expected)}")
-    for name, value in tensors.items():
-        if tuple(value.shape) != tuple(expected[name].shape):
-            raise ValueError(f"reward model snapshot v{msg.version}: {name} has shape "
-                             f"{list(value.shape)}, the spec needs {list(expected[name].shape)}")
-    model.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in tensors.items()})
-    if not (msg.norm_std > 0 and math.isfinite(msg.norm_std) and math.isfinite(msg.norm_mean)):
-        raise ValueError(f"reward model snapshot v{msg.version}: normaliser "
-                         f"({msg.norm_mean}, {msg.norm_std}) is not usable")
-    model.version = int(msg.version)
-    model.norm_mean = float(msg.norm_mean)
-    model.norm_std = float(msg.norm_std)
-    model.num_labels = int(msg.num_labels)
-    model.heldout_accuracy = float(msg.heldout_accuracy)
-
-
-def model_from_snapshot(msg: RewardModelSnapshot, device: torch.device | str | None = None):
-    """Rebuild whichever reward model a snapshot describes, by its spec's kind: a
-    :class:`RewardEnsemble` or a :class:`~pbrl.nets.preference_transformer.PreferenceTransformerEnsemble`
-    (offline refits only: the bus carries MLP ensembles). Raises ValueError for any other kind."""
-    from pbrl.nets.preference_transformer import SPEC_KIND as TRANSFORMER_KIND, PreferenceTransformerEnsemble
-
-    try:
-        kind = json.loads(msg.spec_json).get("kind")
-    except (json.JSONDecodeError, AttributeError):
-        kind = None    # from_snapshot names the problem
-    if kind == TRANSFORMER_KIND:
-        return PreferenceTransformerEnsemble.from_snapshot(msg, device)
-    if kind not in (None, SPEC_KIND):
-        raise ValueError(f"reward model snapshot v{msg.version} is of kind {kind!r}, this pbrl reads "
-                         f"{SPEC_KIND!r} or {TRANSFORMER_KIND!r}")
-    return RewardEnsemble.from_snapshot(msg, device)

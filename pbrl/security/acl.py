@@ -1,7 +1,8 @@
-"""Who may do what on a run's bus: one table, and the router's zenoh ``access_control`` made from it.
+"""Who may do what on a run's bus: the router's zenoh ``access_control``, made from the grants of
+pbrl.roles' table.
 
-``GRANTS`` says, per role, which keys under ``pbrl/<run>/`` it puts, subscribes to, queries and
-answers (``{id}`` is the process's own id). Every role also puts its own status on
+A grant (pbrl.roles.Grant) says, per role, which keys under ``pbrl/<run>/`` it puts, subscribes
+to, queries and answers (``{id}`` is the process's own id). Every role also puts its own status on
 ``status/<role>/{id}``, holds the liveliness token there, and may read who is alive. The router
 (``pbrl router --acl CERTDIR``) admits only certificates from the run's CA and applies, per
 certificate (common name ``ROLE/ID``, pbrl.security.certs), the zenoh rules these grants become, denying
@@ -15,59 +16,28 @@ and ``<id>.<name>`` (the page's annotators).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+from pbrl.bus import topics as T
+from pbrl.roles import ID, ROLES, Grant
 from pbrl.security.certs import Identity, issued
-from pbrl.bus.topics import ROOT
-
-
-@dataclass(frozen=True)
-class Grant:
-    put: tuple[str, ...] = ()
-    subscribe: tuple[str, ...] = ()
-    query: tuple[str, ...] = ()
-    serve: tuple[str, ...] = ()
-
 
 # every role, in addition to its grant
-OWN_STATUS = "status/{role}/{id}"
-READ_STATUS = "status/*/*"
-
-GRANTS: dict[str, Grant] = {
-    "router": Grant(),
-    "recorder": Grant(put=("metrics/{id}",), subscribe=("**",)),
-    "learner": Grant(put=("policy/weights", "flow/credits", "metrics/{id}"),
-                     subscribe=("traj/*", "reward/model"), query=("reward/latest",),
-                     serve=("policy/latest",)),
-    "evaluator": Grant(put=("metrics/{id}",), subscribe=("policy/weights", "reward/model"),
-                       query=("policy/latest", "reward/latest")),
-    "actor": Grant(put=("traj/{id}", "metrics/{id}"), subscribe=("policy/weights", "flow/credits"),
-                   query=("policy/latest",)),
-    "reward-service": Grant(put=("reward/model", "queries/issued", "acks/*", "metrics/{id}"),
-                            subscribe=("traj/*", "labels/*"),
-                            serve=("reward/predict", "reward/latest", "queries/next/*")),
-    "labeler": Grant(put=("labels/{id}", "labels/{id}.$*"), subscribe=("acks/{id}", "acks/{id}.$*"),
-                     query=("queries/next/{id}", "queries/next/{id}.$*")),
-    # pbrl local's and pbrl launch's status display
-    "supervisor": Grant(subscribe=("metrics/*",)),
-    # dashboards, pbrl tensorboard --run: reads everything, changes nothing
-    "observer": Grant(subscribe=("**",), query=("policy/latest", "reward/latest", "reward/predict")),
-}
+OWN_STATUS = T.status_key("{role}", ID)
+READ_STATUS = T.STATUS_ALL
 
 
 def grant(role: str) -> Grant:
     try:
-        return GRANTS[role]
+        return ROLES[role].grant
     except KeyError:
-        raise ValueError(f"no grant for role {role!r}: roles are {', '.join(GRANTS)}") from None
+        raise ValueError(f"no grant for role {role!r}: roles are {', '.join(ROLES)}") from None
 
 
 def _fill(key: str, role: str, process_id: str) -> str:
-    return key.replace("{role}", role).replace("{id}", process_id)
+    return key.replace("{role}", role).replace(ID, process_id)
 
 
 def _abs(keys, run: str) -> list[str]:
-    return [f"{ROOT}/{run}/{k}" for k in keys]
+    return [f"{T.ROOT}/{run}/{k}" for k in keys]
 
 
 def _adv(keys) -> list[str]:

@@ -25,10 +25,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from pbrl.config import ConfigError
 from pbrl.bus.topics import check_name
+from pbrl.roles import ROLES   # the roles a certificate can be issued for
 
-# the roles a certificate can be issued for (pbrl.security.acl has what each may do)
-ROLES = ("router", "recorder", "learner", "evaluator", "actor", "reward-service", "labeler",
-         "supervisor", "observer")
 CA_NAME = "pbrl run CA"
 VALID_DAYS = 825
 
@@ -171,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     p_init.add_argument("dir")
     p_issue = sub.add_parser("issue", help="issue ROLE/ID's certificate from DIR's CA")
     p_issue.add_argument("dir")
-    p_issue.add_argument("--role", required=True, choices=ROLES)
+    p_issue.add_argument("--role", required=True, choices=tuple(ROLES))
     p_issue.add_argument("--id", required=True, help="the process id it runs as (--id of its role)")
     p_issue.add_argument("--host", action="append", default=[],
                          help="a name or address others dial it by (the router's), repeatable")
