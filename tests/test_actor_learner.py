@@ -35,7 +35,9 @@ def eval_returns(text: str) -> list[float]:
 @pytest.mark.timeout(600)
 def test_sac_learns_pendulum_on_the_true_reward(procs, router, run_id):
     with Bus(BusConfig(connect=[router]), run_id, "test", "test") as bus:
-        evaluations = bus.subscribe(bus.topics.key("metrics/evaluator"), S.Metrics, capacity=64)
+        # read after the run: room for all of it (the evaluator reports its counts every 2 s as
+        # well, and a ring of 64 lost the first evaluations of a run slowed to 5 minutes by load)
+        evaluations = bus.subscribe(bus.topics.key("metrics/evaluator"), S.Metrics, capacity=4096)
         ep = evaluator(procs, router, run_id, "--env", "Pendulum-v1", "--set", "eval_every_steps=3000")
         time.sleep(2)  # subscribed before the learner's first policy (it would take the cached one)
         lp = learner(procs, router, run_id, "--algo", "sac", "--env", "Pendulum-v1",

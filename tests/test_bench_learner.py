@@ -1,5 +1,6 @@
-"""The learner's benchmarks run at their --quick size and print their figures as JSON (their
-speed is BENCHMARKS.md's business, not a test's)."""
+"""bench/sac_update.py runs at its --quick size and reports both sides' update rates (their speed
+is BENCHMARKS.md's business, not a test's). bench/wall_time.py has no such test: its pbrl local
+run is what tests/test_local.py runs, and its CleanRL loop is the benchmark's reference only."""
 
 from __future__ import annotations
 
@@ -13,10 +14,10 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run_bench(name: str, tmp_path: Path, *args: str, timeout: int = 300) -> dict:
+def run_bench(name: str, tmp_path: Path) -> dict:
     out = tmp_path / f"{name}.json"
-    done = subprocess.run([sys.executable, str(REPO / "bench" / f"{name}.py"), "--quick", "--json", str(out), *args],
-                          capture_output=True, text=True, timeout=timeout, cwd=tmp_path)
+    done = subprocess.run([sys.executable, str(REPO / "bench" / f"{name}.py"), "--quick", "--json", str(out)],
+                          capture_output=True, text=True, timeout=280, cwd=tmp_path)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     return json.loads(out.read_text())
 
@@ -26,11 +27,3 @@ def test_sac_update_benchmark_compares_with_the_cleanrl_loop(tmp_path):
     result = run_bench("sac_update", tmp_path)
     assert result["device"] == "cpu"
     assert result["cleanrl_updates_per_s_1t"] > 0 and result["pbrl_update_per_s_1t"] > 0
-
-
-@pytest.mark.timeout(400)
-def test_wall_time_benchmark_runs_pbrl_local_and_the_cleanrl_loop(tmp_path):
-    result = run_bench("wall_time", tmp_path, "--runs-dir", str(tmp_path / "runs"), timeout=380)
-    assert result["pbrl_local_wall_s_1500"] > 0 and result["cleanrl_wall_s_1500"] > 0
-    assert result["pbrl_final_return_1500"] is not None  # the evaluator's final evaluation
-    assert (Path(result["pbrl_run_dir_1500"]) / "log.mcap").exists()
