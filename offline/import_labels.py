@@ -383,7 +383,6 @@ def read_steps(log_path: str | Path) -> LogSteps:
         c, h = m.msg, m.msg.header
         read = read_chunk(c, m.topic)
         try:
-            read.check_steps("episode_id", "episode_step", "terminated", "truncated")
             arrays = read.segment_arrays()
             seeds = read.replay_seeds()
         except MessageError as exc:

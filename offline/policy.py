@@ -35,6 +35,7 @@ from learner.transitions import chunk_to_transitions
 from pbrl import devices, envs
 from pbrl.config import ConfigError
 from pbrl.log.reader import LogError, LogReader
+from pbrl.nets import REWARD_MODELS
 from pbrl.nets.policy import build_policy, spec_for_env
 from pbrl.bus.schema import label_value, unpack
 from pbrl.bus import topics as T
@@ -471,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a key: hidden, batch_size, lr, expectile, temperature, cql_alpha, ipl_chi2, "
                         "cpl_alpha, cpl_bias, cpl_bc_fraction, ...")
-    p.add_argument("--reward-model", choices=("mlp", "transformer"),
+    p.add_argument("--reward-model", choices=sorted(REWARD_MODELS),
                    help="iql and cql: the refit reward model, the run's reward_service.model unless given "
                         "(mlp: the MLP ensemble; transformer: the Preference Transformer)")
     p.add_argument("--out", help="write the policy (PolicyWeights) to this file")

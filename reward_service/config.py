@@ -11,11 +11,11 @@ from dataclasses import dataclass, field
 
 from pbrl import devices, envs
 from pbrl.config import ENV_SPEC, ConfigError
+from pbrl.nets import REWARD_MODELS
 from reward_service import extensions
 from reward_service.acquisition import names as acquisition_names
 from reward_service.fit_methods import in_package, package_settings, registered, settings_of
 
-REWARD_MODELS = ("mlp", "transformer")
 RETRAIN_MODES = ("scratch", "finetune")
 LABEL_SCHEDULES = ("rounds", "hyperbolic", "inverse_quadratic", "christiano")
 SHORT_TAILS = ("drop", "pad")

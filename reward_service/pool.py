@@ -123,7 +123,6 @@ class SegmentPool:
         """Cut a chunk into the pool; returns the number of segments it completed."""
         read = read_chunk(chunk)
         try:
-            read.check_steps("episode_id", "episode_step", "terminated", "truncated")
             arrays = read.segment_arrays()
             seeds = read.replay_seeds()
         except MessageError as exc:

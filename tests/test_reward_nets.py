@@ -14,8 +14,9 @@ from conftest import REPO
 from pbrl.bus import schema as S
 from pbrl.nets.preference_transformer import PreferenceTransformerEnsemble
 from pbrl.nets.reward import RewardEnsemble
-from pbrl.nets.reward_models import MODELS, build_reward_model, model_from_snapshot, register
-from reward_service.config import REWARD_MODELS, RewardServiceConfig
+from pbrl.nets import REWARD_MODELS
+from pbrl.nets.reward_models import build_reward_model, model_from_snapshot, register, registered
+from reward_service.config import RewardServiceConfig
 
 torch.set_num_threads(1)
 
@@ -73,7 +74,7 @@ def test_a_snapshot_that_does_not_match_its_spec_is_refused():
 def test_the_registry_reads_each_kinds_snapshots_and_refuses_unknown_kinds():
     transformer = PreferenceTransformerEnsemble(3, 1, members=2, embed_dim=8, heads=2, max_length=4)
     mlp = RewardEnsemble(obs_dim=3, act_dim=1, members=2, hidden=[4])
-    assert set(MODELS) == set(REWARD_MODELS) == {"mlp", "transformer"}   # the config's names are the registry's
+    assert set(registered()) == set(REWARD_MODELS) == {"mlp", "transformer"}   # the light table's names are the registry's
     for model, name, kind in ((mlp, "mlp", "mlp_ensemble"), (transformer, "transformer", "preference_transformer_ensemble")):
         assert (type(model).name, type(model).kind, model.spec()["kind"]) == (name, kind, kind)
         back = model_from_snapshot(S.decode(S.encode(model.to_snapshot()), S.RewardModelSnapshot))
@@ -89,7 +90,7 @@ def test_the_registry_reads_each_kinds_snapshots_and_refuses_unknown_kinds():
         model_from_snapshot(msg)
     with pytest.raises(ValueError, match="clashes with pbrl.nets.reward.RewardEnsemble"):
         register("mlp", "another_kind")(type("Other", (RewardEnsemble,), {}))
-    assert MODELS["mlp"] is RewardEnsemble
+    assert registered()["mlp"] is RewardEnsemble
 
 
 def test_the_registry_imports_no_kind_so_that_no_import_circle_is_possible():
@@ -97,3 +98,7 @@ def test_the_registry_imports_no_kind_so_that_no_import_circle_is_possible():
             "print(sorted(m for m in sys.modules if m.startswith('pbrl.nets.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "['pbrl.nets.reward_models']"
+    # the first read of the registry imports every kind pbrl.nets.REWARD_MODELS names, no caller need
+    code = "import pbrl.nets.reward_models as R; print(sorted(R.registered()))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.strip() == "['mlp', 'transformer']"

@@ -74,8 +74,9 @@ class ChunkArrays:
         return out
 
     def segment_arrays(self) -> dict[str, np.ndarray]:
-        """{field: [T, ...]} of SEGMENT_FIELDS; MessageError unless each has T steps."""
-        self.check_steps(*SEGMENT_FIELDS)
+        """{field: [T, ...]} of SEGMENT_FIELDS; MessageError unless each, and each episode field
+        segments are cut by, has T steps."""
+        self.check_steps("episode_id", "episode_step", "terminated", "truncated", *SEGMENT_FIELDS)
         return {f: getattr(self, f) for f in SEGMENT_FIELDS}
 
     def replay_seeds(self) -> np.ndarray | None:

@@ -19,6 +19,7 @@ accuracy. The reader dispatches on the spec's ``kind``.
 from __future__ import annotations
 
 import abc
+import importlib
 import json
 import math
 from typing import ClassVar
@@ -29,6 +30,7 @@ from torch import Tensor, nn
 
 from pbrl.bus import topics as T
 from pbrl.bus.schema import RewardModelSnapshot, pack_named, unpack_named
+from pbrl.nets import REWARD_MODELS
 
 
 def _tensor(x) -> Tensor:
@@ -170,7 +172,19 @@ class RewardModel(nn.Module, abc.ABC):
 
 # ---------------------------------------------------------------------- the registry
 
-MODELS: dict[str, type[RewardModel]] = {}   # by reward_service.model
+MODELS: dict[str, type[RewardModel]] = {}   # by reward_service.model; read through registered()
+_imported = False
+
+
+def registered() -> dict[str, type[RewardModel]]:
+    """Every kind by name, pbrl.nets.REWARD_MODELS' modules imported on the first call (the kinds
+    import this module, so it cannot import them at its own import)."""
+    global _imported
+    if not _imported:
+        _imported = True
+        for module in REWARD_MODELS.values():
+            importlib.import_module(module)
+    return MODELS
 
 
 def register(name: str, kind: str):
@@ -192,10 +206,11 @@ def build_reward_model(cfg, obs_dim: int, act_dim: int, segment_length: int,
                        generator: torch.Generator | None = None) -> RewardModel:
     """A freshly initialised model of the kind ``cfg.model`` names (a ``RewardServiceConfig``), for
     segments of up to ``segment_length`` steps."""
-    if cfg.model not in MODELS:
+    models = registered()
+    if cfg.model not in models:
         raise ValueError(f"reward_service.model {cfg.model!r} names no registered reward model kind "
-                         f"(registered: {', '.join(sorted(MODELS))}): import the module that registers it")
-    return MODELS[cfg.model].from_config(cfg, obs_dim, act_dim, segment_length, generator)
+                         f"(registered: {', '.join(sorted(models))}): import the module that registers it")
+    return models[cfg.model].from_config(cfg, obs_dim, act_dim, segment_length, generator)
 
 
 # ---------------------------------------------------------------------- snapshots
@@ -217,7 +232,7 @@ def model_from_snapshot(msg: RewardModelSnapshot, device: torch.device | str | N
     Raises ValueError for a kind no imported module registered, or a snapshot that does not fit
     its spec."""
     kind = _spec(msg).get("kind")
-    for cls in MODELS.values():
+    for cls in registered().values():
         if cls.kind == kind:
             return cls.from_snapshot(msg, device)
     raise ValueError(f"reward model snapshot v{msg.version} is of kind {kind!r}, this pbrl reads "
